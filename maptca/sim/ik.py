@@ -1,0 +1,79 @@
+"""Inverse kinematics for one UR3 arm, to a pose of a site on its hand.
+
+The UR3 has a closed-form IK (8 branches): `ur_analytic_ik` solves it in C++ (about 25 us) from the same
+standard DH parameters the MJCF is written from. Of the branches we take the one nearest the current joints
+(after unwrapping each joint by 2 pi into its limits), so Cartesian motions stay on one branch and never flip
+the wrist. A test checks that the analytic forward kinematics and MuJoCo's agree.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import ur_analytic_ik
+
+from maptca.sim.geometry import quat_to_mat
+from maptca.sim.robot import ARM_JOINTS, check_arm
+
+TWO_PI = 2 * np.pi
+
+
+class ArmIK:
+    """IK and FK for one arm of a compiled scene.
+
+    Args:
+        model: the compiled scene.
+        arm: ``"left"`` or ``"right"``.
+        site: suffix of the controlled site on the hand (``"grasp"`` by default).
+    """
+
+    def __init__(self, model: mujoco.MjModel, arm: str, site: str = "grasp"):
+        check_arm(arm)
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, f"{arm}_{site}")
+        if self.site_id < 0:
+            raise ValueError(f"model has no site {arm}_{site!r}")
+        jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"{arm}_{j}") for j in ARM_JOINTS]
+        self.qadr = model.jnt_qposadr[jids]
+        self.lo = model.jnt_range[jids, 0]
+        self.hi = model.jnt_range[jids, 1]
+        mujoco.mj_kinematics(model, self.data)
+        base = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{arm}_base")
+        hand = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{arm}_hand")
+        self.base_R = self.data.xmat[base].reshape(3, 3).copy()
+        self.base_p = self.data.xpos[base].copy()
+        # The site's fixed pose in the flange (hand body) frame; the flange target is site target * inverse.
+        Rh = self.data.xmat[hand].reshape(3, 3)
+        Rs = self.data.site_xmat[self.site_id].reshape(3, 3)
+        self.site_in_flange_R = Rh.T @ Rs
+        self.site_in_flange_p = Rh.T @ (self.data.site_xpos[self.site_id] - self.data.xpos[hand])
+
+    def forward(self, q_arm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Site position (3,) and rotation matrix (3, 3) in the world for arm joints q_arm (6,)."""
+        self.data.qpos[self.qadr] = q_arm
+        mujoco.mj_kinematics(self.model, self.data)
+        return self.data.site_xpos[self.site_id].copy(), self.data.site_xmat[self.site_id].reshape(3, 3).copy()
+
+    def solve(self, q_arm: np.ndarray, pos: np.ndarray, quat: np.ndarray) -> np.ndarray | None:
+        """Joint solution (6,) nearest q_arm that puts the site at (pos, quat), or None when unreachable."""
+        R_site = quat_to_mat(quat)
+        R_fl = R_site @ self.site_in_flange_R.T
+        p_fl = np.asarray(pos, dtype=float) - R_fl @ self.site_in_flange_p
+        T = np.eye(4)
+        T[:3, :3] = self.base_R.T @ R_fl
+        T[:3, 3] = self.base_R.T @ (p_fl - self.base_p)
+        best, best_cost = None, np.inf
+        for sol in ur_analytic_ik.ur3.inverse_kinematics(T):
+            if not np.all(np.isfinite(sol)):
+                continue
+            # unwrap each joint to the 2-pi copy nearest the current value, then require the limits
+            q = sol + TWO_PI * np.round((q_arm - sol) / TWO_PI)
+            if np.any(q < self.lo) or np.any(q > self.hi):
+                q = np.where(q < self.lo, q + TWO_PI, np.where(q > self.hi, q - TWO_PI, q))
+                if np.any(q < self.lo) or np.any(q > self.hi):
+                    continue
+            cost = float(np.sum((q - q_arm) ** 2 * np.array([1, 1, 1, 0.5, 0.5, 0.3])))
+            if cost < best_cost:
+                best, best_cost = q, cost
+        return best

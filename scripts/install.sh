@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# Creates the virtual environment and installs the pinned stack (recipe: shared/docs/stack.md).
+# torch goes in first and alone so that nothing later pulls a CUDA build; lerobot 0.4.4 caps torch < 2.11
+# in its metadata but its dataset code runs on 2.13, hence --no-deps.
+set -euo pipefail
+VENV=${1:-.venv}
+[ -x "$VENV/bin/python" ] || python3 -m venv "$VENV"
+PIP="$VENV/bin/pip"
+"$PIP" install -q -U pip
+"$PIP" install -q torch==2.13.0
+"$PIP" install -q -r requirements.txt
+"$PIP" install -q --no-deps lerobot==0.4.4
+"$PIP" install -q --no-deps -e .
+echo "installed into $VENV"
