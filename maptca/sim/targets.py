@@ -1,0 +1,69 @@
+"""Target regions of the task scenes (bowl, drawer, tray, zones), read from the live simulation state."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+TARGETS = ("bowl", "drawer", "tray", "serve_zone", "person_zone", "cup", "pour_spot")
+POUR_SPOT = np.array([0.24, 0.04])   # where LH#3's cup is held while the kettle pours (world x, y)
+POUR_HEIGHT = 0.10                   # cup bottom above the table while pouring
+
+
+@dataclass(frozen=True)
+class Region:
+    """A target region: centre (3,), half extents along its x/y (or a radius), floor and top heights."""
+
+    centre: np.ndarray
+    half: tuple[float, float] | None
+    radius: float | None
+    yaw: float
+    floor: float
+    top: float
+
+    def contains_xy(self, p: np.ndarray, margin: float = 0.0) -> bool:
+        d = np.asarray(p[:2]) - self.centre[:2]
+        if self.radius is not None:
+            return float(np.hypot(*d)) <= self.radius - margin
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        lx, ly = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+        return abs(lx) <= self.half[0] - margin and abs(ly) <= self.half[1] - margin
+
+    def contains(self, p: np.ndarray, margin: float = 0.0) -> bool:
+        return self.contains_xy(p, margin) and self.floor - 0.01 <= p[2] <= self.top + 0.03
+
+
+def _yaw(xmat: np.ndarray) -> float:
+    return float(np.arctan2(xmat[3], xmat[0]))
+
+
+def region(model: mujoco.MjModel, data: mujoco.MjData, target: str, table_z: float) -> Region:
+    """The region of `target` now (drawer and tray move)."""
+    def body(name):
+        i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if i < 0:
+            raise ValueError(f"target {target!r} is not in this scene")
+        return i
+    if target == "bowl":
+        b = body("bowl")
+        return Region(data.xpos[b].copy(), None, 0.065, 0.0, table_z, table_z + 0.045)
+    if target == "drawer":
+        b = body("drawer")
+        return Region(data.xpos[b].copy(), (0.075, 0.12), None, _yaw(data.xmat[b]), data.xpos[b][2],
+                      data.xpos[b][2] + 0.06)
+    if target == "tray":
+        b = body("tray")
+        return Region(data.xpos[b].copy(), (0.08, 0.115), None, _yaw(data.xmat[b]), data.xpos[b][2] - 0.005,
+                      data.xpos[b][2] + 0.02)
+    if target in ("serve_zone", "person_zone"):
+        b = body(target)
+        g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, target)
+        return Region(data.xpos[b].copy(), None, float(model.geom_size[g][0]), 0.0, table_z, table_z + 0.3)
+    if target == "cup":
+        b = body("cup")
+        return Region(data.xpos[b].copy(), None, 0.03, 0.0, data.xpos[b][2], data.xpos[b][2] + 0.2)
+    if target == "pour_spot":
+        return Region(np.array([*POUR_SPOT, table_z]), None, 0.035, 0.0, table_z, table_z + 0.4)
+    raise ValueError(f"unknown target {target!r}; valid targets: {list(TARGETS)}")

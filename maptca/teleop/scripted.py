@@ -1,0 +1,398 @@
+"""The scripted operator: the automated stand-in for the paper's human teleoperator.
+
+It drives the same device interface a person would (per arm a task-space delta and a hand-closure trigger,
+with a grasp-type preset per object), through the env's task-space layer, and records every control step.
+Each primitive action is a *skill*: a generator that reads the live scene and yields, per control step, the
+arm's desired site pose and trigger value. Skills are closed-loop where it matters (a move corrects for how
+the object actually sits in the hand; a pour servoes the spout over the cup).
+
+Whole LH tasks run the reference plans of `maptca.sim.plans`, both arms at once, each arm starting a step only
+when the steps it waits for are finished.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterator
+
+import mujoco
+import numpy as np
+
+from maptca.sim.env import BimanualEnv
+from maptca.sim.geometry import palm_down_quat, quat_to_mat, yaw_of
+from maptca.sim.objects import ObjectSpec, get_object
+from maptca.sim.plans import PAStep, reference_plan
+from maptca.sim.robot import ARMS, HAND_OPEN, HOME_ARM, check_arm
+from maptca.sim.targets import POUR_HEIGHT, POUR_SPOT
+from maptca.sim.task_space import CMD_PER_ARM, MAX_DPOS
+from maptca.teleop.grasp import GraspPlan, plan_grasp
+
+Target = tuple[np.ndarray, np.ndarray, float]   # site position, orientation, trigger closure
+CARRY_CLEARANCE = 0.05   # m above a target's rim while carrying
+SPEED = 0.012            # m per control step in free motion (0.3 m/s)
+PRE_SYNERGY = np.array([0.0, 1 / 3, 2 / 3, 1.0])
+POUR_ROLL = np.deg2rad(70)
+
+
+@dataclass
+class Episode:
+    """One recorded demonstration: frames and per-PA outcomes."""
+
+    task: str
+    frames: list[dict] = field(default_factory=list)
+    pa_results: dict[str, bool] = field(default_factory=dict)   # step key -> success at the skill's end
+    pa_spans: dict[str, tuple[int, int]] = field(default_factory=dict)   # step key -> (first, last) frame
+
+    @property
+    def success(self) -> bool:
+        return bool(self.pa_results) and all(self.pa_results.values())
+
+
+def _geom_spec(model: mujoco.MjModel, geom: str, name: str) -> ObjectSpec:
+    """An ObjectSpec for a scene part that is not in the catalogue (LH#3's cup), read from its geom."""
+    g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, geom)
+    t = {int(mujoco.mjtGeom.mjGEOM_CYLINDER): "cylinder", int(mujoco.mjtGeom.mjGEOM_BOX): "box"}[int(model.geom_type[g])]
+    size = tuple(float(x) for x in model.geom_size[g][: 2 if t == "cylinder" else 3])
+    return ObjectSpec(name, "fixture", t, size, float(model.body_mass[model.geom_bodyid[g]]), (1, 1, 1, 1))
+
+
+class ScriptedOperator:
+    """Performs PAs and whole LH tasks on a `BimanualEnv` created with ``action_mode="task"``."""
+
+    def __init__(self, env: BimanualEnv):
+        if env.config.action_mode != "task":
+            raise ValueError("the scripted operator drives the task-space layer: create the env with "
+                             f"action_mode='task' (got {env.config.action_mode!r})")
+        self.env = env
+        self.layer = env.layer
+        self.trigger = {arm: 0.0 for arm in ARMS}
+        self.episode: Episode | None = None
+        self.slot_objects = dict(zip(("obj_a", "obj_b"), env.objects))
+
+    # --- scene queries -----------------------------------------------------------------------------------
+    def _pos(self, body: str) -> np.ndarray:
+        return self.env.pred.pos(body).copy()
+
+    def _site(self, arm: str) -> np.ndarray:
+        return self.env.data.site_xpos[self.env.h.site_id[f"{arm}_grasp"]].copy()
+
+    def _spec(self, body: str) -> ObjectSpec:
+        if body in self.slot_objects:
+            return get_object(self.slot_objects[body])
+        if body == "cup":
+            return _geom_spec(self.env.model, "cup_geom", "cup")
+        raise ValueError(f"no grasp preset for {body!r}")
+
+    # --- the device: one control step --------------------------------------------------------------------
+    def _step(self, targets: dict[str, Target]) -> None:
+        cmd = np.zeros(2 * CMD_PER_ARM)
+        for k, arm in enumerate(ARMS):
+            pos, quat, closure = targets[arm]
+            c = cmd[k * CMD_PER_ARM:(k + 1) * CMD_PER_ARM]
+            c[:3] = pos - self.layer.pos[arm]
+            # rotation delta (world axis-angle) from the layer's current target orientation
+            qerr = np.zeros(4)
+            qneg = np.zeros(4)
+            mujoco.mju_negQuat(qneg, self.layer.quat[arm])
+            mujoco.mju_mulQuat(qerr, quat, qneg)
+            rv = np.zeros(3)
+            mujoco.mju_quat2Vel(rv, qerr, 1.0)
+            c[3:6] = rv
+            c[6] = closure
+        obs_before = self.env._obs()
+        obs, _, _, _, info = self.env.step(cmd)
+        if self.episode is not None:
+            self.episode.frames.append({
+                "state": obs_before["state"], "environment_state": obs_before["environment_state"],
+                "action": self.layer.joints.copy(), "command": cmd, "pa_success": info.get("pa_success", {}),
+            })
+
+    # --- motion primitives (generators yielding one arm's target per step) -------------------------------
+    def _line(self, arm: str, goal: np.ndarray, quat: np.ndarray, closure: tuple[float, float] | float,
+              speed: float = SPEED, min_steps: int = 3) -> Iterator[Target]:
+        start = self.layer.pos[arm].copy()
+        q0 = self.layer.quat[arm].copy()
+        c0, c1 = (closure, closure) if np.isscalar(closure) else closure
+        dist = float(np.linalg.norm(goal - start))
+        ang = 2 * np.arccos(min(1.0, abs(float(np.dot(q0, quat)))))
+        n = max(min_steps, int(np.ceil(dist / speed)), int(np.ceil(ang / 0.06)))
+        for i in range(1, n + 1):
+            a = i / n
+            s = a * a * (3 - 2 * a)   # smoothstep: zero speed at both ends
+            q = np.zeros(4)
+            mujoco.mju_slerp(q, q0, quat, s) if hasattr(mujoco, "mju_slerp") else None
+            if not np.any(q):
+                q = quat if s > 0.5 else q0
+            yield start + s * (goal - start), q, c0 + s * (c1 - c0)
+
+    def _wait(self, arm: str, steps: int) -> Iterator[Target]:
+        for _ in range(steps):
+            yield self.layer.pos[arm].copy(), self.layer.quat[arm].copy(), self.trigger[arm]
+
+    def _home(self, arm: str) -> Iterator[Target]:
+        p, R = self.layer.ik[arm].forward(HOME_ARM[arm])
+        from maptca.sim.geometry import mat_to_quat
+        yield from self._line(arm, p, mat_to_quat(R), 0.0)
+
+    # --- skills (one per PA) -------------------------------------------------------------------------------
+    def skill(self, step: PAStep) -> Iterator[Target]:
+        fn = getattr(self, f"_skill_{step.pa}", None)
+        if fn is None:
+            raise ValueError(f"unknown primitive action {step.pa!r}")
+        yield from fn(step)
+
+    def _grasp_plan(self, arm: str, body: str) -> GraspPlan:
+        env = self.env
+        bid = env.h.body_id[body]
+        base = env.data.xpos[env.h.body_id[f"{arm}_base"]]
+        if body == "kettle":
+            # the kettle is taken by its top handle: a bar along the kettle's y axis
+            site = env.data.site_xpos[env.h.site_id["kettle_handle"]].copy()
+            handle = ObjectSpec("kettle_handle", "fixture", "box", (0.011, 0.045, 0.011), 0.02, (0, 0, 0, 1))
+            top = site[2] - 0.055 + 0.0
+            return plan_grasp(handle, site, yaw_of(env.data.xquat[bid]), base, arm, top)
+        return plan_grasp(self._spec(body), env.data.xpos[bid].copy(), yaw_of(env.data.xquat[bid]), base, arm,
+                          env.h.table_z)
+
+    def _skill_grasp(self, step: PAStep) -> Iterator[Target]:
+        arm = step.arm
+        plan = self._grasp_plan(arm, step.body)
+        self.layer.set_synergy(arm, PRE_SYNERGY, np.stack([HAND_OPEN, plan.hand_pre, plan.hand_fingers,
+                                                           plan.hand_closed]))
+        above = plan.site_pos + np.array([0, 0, 0.08])
+        yield from self._line(arm, above, plan.quat, (0.0, 1 / 3))
+        yield from self._line(arm, plan.site_pos, plan.quat, 1 / 3, speed=0.006)
+        yield from self._line(arm, plan.site_pos, plan.quat, (1 / 3, 2 / 3), min_steps=12)
+        yield from self._line(arm, plan.site_pos, plan.quat, (2 / 3, 1.0), min_steps=10)
+        self.trigger[arm] = 1.0
+        yield from self._wait(arm, 4)
+        yield from self._line(arm, plan.site_pos + np.array([0, 0, 0.05]), plan.quat, 1.0, speed=0.004)
+        yield from self._wait(arm, 3)
+
+    def _skill_lift(self, step: PAStep) -> Iterator[Target]:
+        arm = step.arm
+        rest = self.env.pred.rest_z[step.body]
+        rise = 0.12 - (self._pos(step.body)[2] - rest)
+        goal = self.layer.pos[arm] + np.array([0, 0, max(rise, 0.0)])
+        yield from self._line(arm, goal, self.layer.quat[arm], 1.0, speed=0.006)
+        yield from self._wait(arm, 4)
+
+    def _carry_goal(self, arm: str, body: str, xy: np.ndarray, bottom_z: float) -> np.ndarray:
+        """Site position that puts `body`'s centre over xy with its bottom at bottom_z, given how it sits in
+        the hand now."""
+        offset = self._pos(body) - self._site(arm)          # object relative to the site, world frame
+        half_h = self._pos(body)[2] - self._bottom(body)
+        return np.array([xy[0] - offset[0], xy[1] - offset[1], bottom_z + half_h - offset[2]])
+
+    def _bottom(self, body: str) -> float:
+        if body in self.slot_objects:
+            return self._pos(body)[2] - self._spec(body).half_height
+        return self._pos(body)[2] - (self.env.pred.rest_z[body] - self.env.h.table_z)
+
+    def _skill_move(self, step: PAStep) -> Iterator[Target]:
+        arm, body = step.arm, step.body
+        r = self.env.pred.region(step.target)
+        if step.target == "pour_spot":
+            bottom = self.env.h.table_z + POUR_HEIGHT
+            xy = POUR_SPOT
+        else:
+            bottom = max(r.top + CARRY_CLEARANCE, self._bottom(body))
+            xy = r.centre[:2]
+        # closed loop: re-aim twice as the object settles in the hand during the motion
+        for speed in (SPEED, 0.004, 0.004):
+            goal = self._carry_goal(arm, body, xy, bottom)
+            yield from self._line(arm, goal, self.layer.quat[arm], 1.0, speed=speed)
+        yield from self._wait(arm, 3)
+
+    def _skill_release(self, step: PAStep) -> Iterator[Target]:
+        arm, body = step.arm, step.body
+        r = self.env.pred.region(step.target)
+        goal = self._carry_goal(arm, body, r.centre[:2], r.floor + 0.015)
+        yield from self._line(arm, goal, self.layer.quat[arm], 1.0, speed=0.005)
+        yield from self._line(arm, goal, self.layer.quat[arm], (1.0, 1 / 3), min_steps=8)
+        self.trigger[arm] = 0.0
+        yield from self._line(arm, goal, self.layer.quat[arm], (1 / 3, 0.0), min_steps=4)
+        yield from self._line(arm, goal + np.array([0, 0, 0.1]), self.layer.quat[arm], 0.0)
+        yield from self._home(arm)
+        yield from self._wait(arm, 5)
+
+    def _skill_hold(self, step: PAStep) -> Iterator[Target]:
+        if step.body == "kettle":
+            # back upright after the pour, still holding
+            yaw = yaw_of(self.layer.quat[step.arm]) if False else None
+        arm = step.arm
+        if self._roll.get(arm):
+            q = palm_down_quat(self._roll_yaw[arm])
+            yield from self._line(arm, self.layer.pos[arm], q, 1.0, min_steps=15)
+            self._roll[arm] = 0.0
+        yield from self._wait(arm, 15)
+
+    _roll: dict = {}
+    _roll_yaw: dict = {}
+
+    def _skill_tilt(self, step: PAStep) -> Iterator[Target]:
+        arm = step.arm
+        env = self.env
+        tip_id, mouth_id = env.h.site_id["kettle_spout_tip"], env.h.site_id["cup_mouth"]
+        R = quat_to_mat(self.layer.quat[arm])
+        yaw = float(np.arctan2(R[1, 2], R[0, 2]))   # the hand axis (palm z) heading
+        self._roll_yaw = {**self._roll_yaw, arm: yaw}
+        # roll about the hand axis; the sign that turns the spout (+y of the kettle) downward
+        sign = -1.0 if arm == "right" else 1.0
+        n = 40
+        for i in range(1, n + 1):
+            roll = sign * POUR_ROLL * min(1.0, i / (0.7 * n))
+            q = palm_down_quat(yaw, roll)
+            tip, mouth = env.data.site_xpos[tip_id], env.data.site_xpos[mouth_id]
+            err = np.zeros(3)
+            err[:2] = mouth[:2] - tip[:2]
+            err[2] = (mouth[2] + 0.05) - tip[2]
+            pos = self.layer.pos[arm] + np.clip(0.35 * err, -0.01, 0.01)
+            yield pos, q, 1.0
+        self._roll = {**self._roll, arm: sign * POUR_ROLL}
+        yield from self._wait(arm, 5)
+
+    def _skill_push(self, step: PAStep) -> Iterator[Target]:
+        arm, body = step.arm, step.body
+        if body == "drawer":
+            yield from self._push_drawer(arm)
+        elif body == "cup":
+            yield from self._push_held(arm, body, step.target)
+        else:
+            yield from self._push_tray(arm, body, step.target)
+
+    def _fist(self, arm: str) -> None:
+        from maptca.sim.robot import HAND_CLOSED
+        self.layer.set_synergy(arm, np.array([0.0, 1.0]), np.stack([HAND_OPEN, HAND_CLOSED]))
+
+    def _push_drawer(self, arm: str) -> Iterator[Target]:
+        env = self.env
+        self._fist(arm)
+        handle = env.data.site_xpos[env.h.site_id["drawer_handle"]].copy()
+        quat = palm_down_quat(0.0)
+        # knuckles of the fist face +x; start behind the handle at its height
+        start = handle + np.array([-0.10, 0.0, 0.03])
+        yield from self._line(arm, start + np.array([0, 0, 0.06]), quat, (0.0, 1.0))
+        yield from self._line(arm, start, quat, 1.0, speed=0.006)
+        for _ in range(60):
+            if env.pred.drawer_opening() <= 0.002:
+                break
+            yield self.layer.pos[arm] + np.array([0.006, 0, 0]), quat, 1.0
+        yield from self._line(arm, self.layer.pos[arm] + np.array([-0.08, 0, 0.06]), quat, 1.0)
+
+    def _push_tray(self, arm: str, body: str, target: str) -> Iterator[Target]:
+        env = self.env
+        self._fist(arm)
+        zone = env.pred.region(target).centre
+        tray = self._pos(body)
+        direction = np.append((zone - tray)[:2], 0.0)
+        direction /= max(np.linalg.norm(direction), 1e-9)
+        quat = palm_down_quat(float(np.arctan2(direction[1], direction[0])))
+        contact = tray - direction * 0.16 + np.array([0, 0, 0.035])
+        yield from self._line(arm, contact + np.array([0, 0, 0.08]), quat, (0.0, 1.0))
+        yield from self._line(arm, contact, quat, 1.0, speed=0.006)
+        for _ in range(80):
+            tray = self._pos(body)
+            if np.hypot(*(zone[:2] - tray[:2])) < 0.02:
+                break
+            yield self.layer.pos[arm] + 0.005 * direction, quat, 1.0
+        yield from self._line(arm, self.layer.pos[arm] + np.array([0, 0, 0.08]) - 0.04 * direction, quat, 1.0)
+
+    def _push_held(self, arm: str, body: str, target: str) -> Iterator[Target]:
+        """Sets the held object down and slides it along the table into the zone, then lets go."""
+        zone = self.env.pred.region(target).centre
+        down = self._carry_goal(arm, body, self._pos(body)[:2], self.env.h.table_z + 0.004)
+        yield from self._line(arm, down, self.layer.quat[arm], 1.0, speed=0.005)
+        goal = self._carry_goal(arm, body, zone[:2], self.env.h.table_z + 0.002)
+        yield from self._line(arm, goal, self.layer.quat[arm], 1.0, speed=0.006)
+        yield from self._line(arm, goal, self.layer.quat[arm], (1.0, 0.0), min_steps=8)
+        self.trigger[arm] = 0.0
+        yield from self._line(arm, goal + np.array([0, 0, 0.1]), self.layer.quat[arm], 0.0)
+
+    def _skill_pull(self, step: PAStep) -> Iterator[Target]:
+        env = self.env
+        arm = step.arm
+        from maptca.sim.robot import HAND_CLOSED
+        hook = np.stack([HAND_OPEN, 0.5 * (HAND_OPEN + HAND_CLOSED)])
+        hook[:, 12:] = HAND_OPEN[12:]    # thumb stays out of the way
+        self.layer.set_synergy(arm, np.array([0.0, 1.0]), hook)
+        handle = env.data.site_xpos[env.h.site_id["drawer_handle"]].copy()
+        quat = palm_down_quat(0.0)
+        # fingertips hook behind the bar: the fingers' middle joints sit above the bar, tips curl down past it
+        above = handle + np.array([-0.085, 0.0, 0.06])
+        yield from self._line(arm, above + np.array([0, 0, 0.05]), quat, 0.0)
+        yield from self._line(arm, above, quat, 0.0, speed=0.006)
+        yield from self._line(arm, above, quat, (0.0, 1.0), min_steps=12)
+        for _ in range(60):
+            if env.pred.drawer_opening() >= 0.13:
+                break
+            yield self.layer.pos[arm] + np.array([-0.005, 0, 0]), quat, 1.0
+        yield from self._line(arm, self.layer.pos[arm], quat, (1.0, 0.0), min_steps=6)
+        yield from self._line(arm, self.layer.pos[arm] + np.array([0, 0, 0.08]), quat, 0.0)
+
+    # --- running ---------------------------------------------------------------------------------------------
+    def run_steps(self, steps: tuple[PAStep, ...], record: bool = True, max_steps: int = 2500) -> Episode:
+        """Runs plan steps with both arms concurrently; returns the recorded episode."""
+        env = self.env
+        self.episode = Episode(env.config.task) if record else None
+        ep = self.episode or Episode(env.config.task)
+        queues = {arm: [s for s in steps if s.arm == arm] for arm in ARMS}
+        done: set[str] = set()
+        current: dict[str, tuple[PAStep, Iterator[Target], int] | None] = {arm: None for arm in ARMS}
+        idle = {arm: self._wait_forever(arm) for arm in ARMS}
+        known = {s.key for s in steps}
+        for _ in range(max_steps):
+            targets = {}
+            for arm in ARMS:
+                if current[arm] is None and queues[arm]:
+                    nxt = queues[arm][0]
+                    if all(a in done or a not in known for a in nxt.after):
+                        queues[arm].pop(0)
+                        current[arm] = (nxt, self.skill(nxt), len(ep.frames))
+                tgt = None
+                while current[arm] is not None and tgt is None:
+                    s, gen, first = current[arm]
+                    tgt = next(gen, None)
+                    if tgt is None:   # skill finished: judge it now
+                        env.pred.refresh()
+                        ep.pa_results[s.key] = env.pred.check(s.pa, s.arm, s.body, s.target)
+                        ep.pa_spans[s.key] = (first, max(first, len(ep.frames) - 1))
+                        done.add(s.key)
+                        current[arm] = None
+                        if queues[arm]:
+                            nxt = queues[arm][0]
+                            if all(a in done or a not in known for a in nxt.after):
+                                queues[arm].pop(0)
+                                current[arm] = (nxt, self.skill(nxt), len(ep.frames))
+                targets[arm] = tgt if tgt is not None else next(idle[arm])
+            if all(current[a] is None and not queues[a] for a in ARMS):
+                break
+            self._step(targets)
+        for s in steps:
+            ep.pa_results.setdefault(s.key, False)
+        self.episode = None
+        return ep
+
+    def _wait_forever(self, arm: str) -> Iterator[Target]:
+        while True:
+            yield self.layer.pos[arm].copy(), self.layer.quat[arm].copy(), self.trigger[arm]
+
+    def run_task(self, record: bool = True) -> Episode:
+        """Performs the env's whole LH task (its reference plan)."""
+        return self.run_steps(reference_plan(self.env.config.task), record)
+
+
+def run_pa(env: BimanualEnv, pa: str, arm: str, body: str | None = None, target: str | None = None,
+           record: bool = True) -> Episode:
+    """Performs one PA (with the steps it needs first, e.g. grasp before lift) on a reset env."""
+    check_arm(arm)
+    plan = reference_plan(env.config.task)
+    mine = [s for s in plan if s.arm == arm and (body is None or s.body == body)]
+    if pa == "pull":
+        return ScriptedOperator(env).run_steps((PAStep(arm, "pull", "drawer"),), record)
+    idx = next((i for i, s in enumerate(mine) if s.pa == pa), None)
+    if idx is None:
+        valid = sorted({s.pa for s in plan if s.arm == arm} | ({"pull"} if env.h.drawer_qpos >= 0 else set()))
+        raise ValueError(f"PA {pa!r} is not part of task {env.config.task!r} for the {arm} arm; valid: {valid}")
+    steps = tuple(PAStep(s.arm, s.pa, s.body, s.target) for s in mine[: idx + 1])
+    return ScriptedOperator(env).run_steps(steps, record)

@@ -1,0 +1,1 @@
+"""Dagster wiring: ``Definitions``, jobs and the command-line runner (``python -m pipelines.run_main``)."""

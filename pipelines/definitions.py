@@ -1,0 +1,15 @@
+"""The Dagster code location: every asset, its resources and the main job (``dagster dev -m pipelines.definitions``)."""
+
+from __future__ import annotations
+
+from dagster import AssetSelection, Definitions, define_asset_job
+
+from assets_defs import ALL_ASSETS, Storage
+
+main_job = define_asset_job(
+    "main_job",
+    selection=AssetSelection.all(),
+    description="Every asset, one scene variant (partition) per run; partitioning comes from the assets.",
+)
+
+defs = Definitions(assets=ALL_ASSETS, resources={"storage": Storage()}, jobs=[main_job])

@@ -1,0 +1,88 @@
+"""The Dagster layer: definitions load, the scene asset materializes, run_main is incremental."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+from dagster import DagsterInstance, Definitions, materialize
+
+from assets_defs import ALL_ASSETS, Storage
+from assets_defs.code_version import code_version_of
+from assets_defs.presets import PRESETS, run_config
+from assets_defs.scene import MJB_NAME, XML_NAME, scene
+from maptca.sim.robot import NUM_ACTUATORS
+from maptca.sim.tasks import VARIANTS
+from pipelines import run_main
+from pipelines.definitions import defs
+
+
+def test_definitions_load():
+    Definitions.validate_loadable(defs)
+    assert defs.resolve_job_def("main_job").partitions_def is not None
+    assert set(scene.partitions_def.get_partition_keys()) == set(VARIANTS)
+
+
+def test_presets_selectable():
+    for name in ("smoke", "default", "paper"):
+        assert isinstance(run_config(name), dict)
+    run_config("smoke")["ops"]["x"] = 1
+    assert "x" not in PRESETS["smoke"]["ops"]
+    with pytest.raises(ValueError, match="'huge'.*smoke"):
+        run_config("huge")
+
+
+def test_storage_writes_atomically(tmp_path):
+    storage = Storage(root=str(tmp_path))
+    with storage.atomic_dir("a", "b") as tmp:
+        (tmp / "f.txt").write_text("good")
+    with pytest.raises(RuntimeError):
+        with storage.atomic_dir("a", "b") as tmp:
+            (tmp / "f.txt").write_text("half")
+            raise RuntimeError("interrupted")
+    assert (storage.path("a", "b") / "f.txt").read_text() == "good"
+    with storage.atomic_dir("a", "b") as tmp:
+        (tmp / "f.txt").write_text("new")
+    assert (storage.path("a", "b") / "f.txt").read_text() == "new"
+    assert [p.name for p in storage.path("a").iterdir()] == ["b"]
+
+
+def test_code_version_tracks_sources():
+    v = code_version_of("maptca.sim.scene", extra_files=["robot_models/*.xml"])
+    assert v == code_version_of("maptca.sim.scene", extra_files=["robot_models/*.xml"]) and len(v) == 12
+    assert v != code_version_of("maptca.sim.scene")
+    with pytest.raises(ValueError, match="nothing_here"):
+        code_version_of("maptca.sim.scene", extra_files=["nothing_here/*.xml"])
+
+
+@pytest.mark.parametrize("partition", ["lh1", "lh1_unseen"])
+def test_scene_materializes(tmp_path, partition):
+    storage = Storage(root=str(tmp_path / "out"))
+    result = materialize([scene], instance=DagsterInstance.ephemeral(), partition_key=partition,
+                         resources={"storage": storage})
+    assert result.success
+    (event,) = result.get_asset_materialization_events()
+    meta = event.materialization.metadata
+    assert meta["nu"].value == NUM_ACTUATORS
+    assert meta["objects"].value == list(VARIANTS[partition][1])
+    out = storage.path("scene", partition)
+    model = mujoco.MjModel.from_binary_path(str(out / MJB_NAME))
+    assert model.nu == NUM_ACTUATORS
+    # The flattened XML is the same scene as the MJB (same objects in the slots).
+    from_xml = mujoco.MjModel.from_xml_path(str(out / XML_NAME))
+    assert (from_xml.nq, from_xml.ngeom, from_xml.nu) == (model.nq, model.ngeom, model.nu)
+    np.testing.assert_allclose(from_xml.geom_size, model.geom_size)
+    np.testing.assert_allclose(from_xml.body_mass, model.body_mass)
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")], "temp folders left behind"
+
+
+def test_run_main_is_incremental(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("DAGSTER_HOME", str(tmp_path / "home"))
+    root = str(tmp_path / "out")
+    first = run_main.run("smoke", ["lh3"], output_root=root)
+    assert first == {"lh3": [k.to_user_string() for a in ALL_ASSETS for k in a.keys]}
+    assert (tmp_path / "home" / "dagster.yaml").exists()
+    assert run_main.run("smoke", ["lh3"], output_root=root) == {"lh3": []}
+    assert "lh3: up to date" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="'lh9'"):
+        run_main.run("smoke", ["lh9"], output_root=root)
