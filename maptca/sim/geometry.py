@@ -49,3 +49,17 @@ def tilt_of(quat: np.ndarray) -> float:
     """Angle (rad) between a body's z axis and the world vertical."""
     R = quat_to_mat(quat)
     return float(np.arccos(np.clip(R[2, 2], -1.0, 1.0)))
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
+    """Spherical interpolation between unit quaternions (shortest way round)."""
+    q0 = np.asarray(q0, dtype=float)
+    q1 = np.asarray(q1, dtype=float)
+    dot = float(np.dot(q0, q1))
+    if dot < 0.0:
+        q1, dot = -q1, -dot
+    if dot > 0.9995:
+        q = q0 + t * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = np.arccos(dot)
+    return (np.sin((1 - t) * theta) * q0 + np.sin(t * theta) * q1) / np.sin(theta)

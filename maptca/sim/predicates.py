@@ -16,7 +16,7 @@ from maptca.sim.targets import region
 
 GRASP_RISE = 0.02       # m: a grasp has lifted the object at least this much
 LIFT_HEIGHT = 0.08      # m above its resting height
-MOVE_TOL = 0.035        # m, horizontal, to the target's centre
+MOVE_MARGIN = 0.02      # m: a moved object is over its target region, this far inside its edge
 REST_SPEED = 0.05       # m/s: released objects have settled
 HOLD_SPEED = 0.03       # m/s: a held object is steady
 POUR_ANGLE = np.deg2rad(40)
@@ -98,10 +98,8 @@ class Predicates:
         return self.held(arm, body) and self.rise(body) >= LIFT_HEIGHT
 
     def move(self, arm: str, body: str, target: str) -> bool:
-        r = self.region(target)
-        p = self.pos(body)
         return (self.held(arm, body) and self.rise(body) >= 0.03
-                and float(np.hypot(*(p[:2] - r.centre[:2]))) <= MOVE_TOL)
+                and self.region(target).contains_xy(self.pos(body), margin=MOVE_MARGIN))
 
     def release(self, arm: str, body: str, target: str) -> bool:
         return (not self.touched_by(arm, body) and self.region(target).contains(self.pos(body))

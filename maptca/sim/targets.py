@@ -65,5 +65,5 @@ def region(model: mujoco.MjModel, data: mujoco.MjData, target: str, table_z: flo
         b = body("cup")
         return Region(data.xpos[b].copy(), None, 0.03, 0.0, data.xpos[b][2], data.xpos[b][2] + 0.2)
     if target == "pour_spot":
-        return Region(np.array([*POUR_SPOT, table_z]), None, 0.035, 0.0, table_z, table_z + 0.4)
+        return Region(np.array([*POUR_SPOT, table_z]), None, 0.055, 0.0, table_z, table_z + 0.4)
     raise ValueError(f"unknown target {target!r}; valid targets: {list(TARGETS)}")

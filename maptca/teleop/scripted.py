@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from maptca.sim.env import BimanualEnv
-from maptca.sim.geometry import palm_down_quat, quat_to_mat, yaw_of
+from maptca.sim.geometry import mat_to_quat, palm_down_quat, quat_to_mat, slerp, yaw_of
 from maptca.sim.objects import ObjectSpec, get_object
 from maptca.sim.plans import PAStep, reference_plan
 from maptca.sim.robot import ARMS, HAND_OPEN, HOME_ARM, check_arm
@@ -32,6 +32,8 @@ CARRY_CLEARANCE = 0.05   # m above a target's rim while carrying
 SPEED = 0.012            # m per control step in free motion (0.3 m/s)
 PRE_SYNERGY = np.array([0.0, 1 / 3, 2 / 3, 1.0])
 POUR_ROLL = np.deg2rad(70)
+# per-arm drop point in shared containers: (dx, dy toward the arm's own side) from the centre, m
+DROP_OFFSETS = {"bowl": (0.0, 0.025), "drawer": (-0.03, 0.06), "tray": (-0.01, 0.055)}
 
 
 @dataclass
@@ -119,11 +121,7 @@ class ScriptedOperator:
         for i in range(1, n + 1):
             a = i / n
             s = a * a * (3 - 2 * a)   # smoothstep: zero speed at both ends
-            q = np.zeros(4)
-            mujoco.mju_slerp(q, q0, quat, s) if hasattr(mujoco, "mju_slerp") else None
-            if not np.any(q):
-                q = quat if s > 0.5 else q0
-            yield start + s * (goal - start), q, c0 + s * (c1 - c0)
+            yield start + s * (goal - start), slerp(q0, quat, s), c0 + s * (c1 - c0)
 
     def _wait(self, arm: str, steps: int) -> Iterator[Target]:
         for _ in range(steps):
@@ -131,7 +129,6 @@ class ScriptedOperator:
 
     def _home(self, arm: str) -> Iterator[Target]:
         p, R = self.layer.ik[arm].forward(HOME_ARM[arm])
-        from maptca.sim.geometry import mat_to_quat
         yield from self._line(arm, p, mat_to_quat(R), 0.0)
 
     # --- skills (one per PA) -------------------------------------------------------------------------------
@@ -177,12 +174,28 @@ class ScriptedOperator:
         yield from self._line(arm, goal, self.layer.quat[arm], 1.0, speed=0.006)
         yield from self._wait(arm, 4)
 
-    def _carry_goal(self, arm: str, body: str, xy: np.ndarray, bottom_z: float) -> np.ndarray:
+    def _carry_goal(self, arm: str, body: str, xy: np.ndarray, bottom_z: float,
+                    quat: np.ndarray | None = None) -> np.ndarray:
         """Site position that puts `body`'s centre over xy with its bottom at bottom_z, given how it sits in
-        the hand now."""
-        offset = self._pos(body) - self._site(arm)          # object relative to the site, world frame
+        the hand now (and with the hand turned to `quat`, if given)."""
+        R_now = quat_to_mat(self.layer.quat[arm])
+        offset_palm = R_now.T @ (self._pos(body) - self._site(arm))   # object in the hand, palm frame
+        R = quat_to_mat(quat) if quat is not None else R_now
+        offset = R @ offset_palm
         half_h = self._pos(body)[2] - self._bottom(body)
         return np.array([xy[0] - offset[0], xy[1] - offset[1], bottom_z + half_h - offset[2]])
+
+    def _drop_point(self, arm: str, target: str) -> tuple[np.ndarray, np.ndarray]:
+        """Where in a shared container this arm puts its object (each arm uses its own half, nearer its
+        base, so both stay in reach and the objects do not land on each other), and the hand orientation
+        for it (fingers pointing away from the shoulder)."""
+        r = self.env.pred.region(target)
+        side = 1.0 if arm == "left" else -1.0
+        xy = r.centre[:2].copy()
+        if target in DROP_OFFSETS:
+            xy += np.array([DROP_OFFSETS[target][0], side * DROP_OFFSETS[target][1]])
+        base = self.env.data.xpos[self.env.h.body_id[f"{arm}_base"]]
+        return xy, palm_down_quat(float(np.arctan2(xy[1] - base[1], xy[0] - base[0])))
 
     def _bottom(self, body: str) -> float:
         if body in self.slot_objects:
@@ -194,20 +207,21 @@ class ScriptedOperator:
         r = self.env.pred.region(step.target)
         if step.target == "pour_spot":
             bottom = self.env.h.table_z + POUR_HEIGHT
-            xy = POUR_SPOT
+            xy, quat = POUR_SPOT, self.layer.quat[arm].copy()
         else:
             bottom = max(r.top + CARRY_CLEARANCE, self._bottom(body))
-            xy = r.centre[:2]
+            xy, quat = self._drop_point(arm, step.target)
         # closed loop: re-aim twice as the object settles in the hand during the motion
         for speed in (SPEED, 0.004, 0.004):
-            goal = self._carry_goal(arm, body, xy, bottom)
-            yield from self._line(arm, goal, self.layer.quat[arm], 1.0, speed=speed)
+            goal = self._carry_goal(arm, body, xy, bottom, quat)
+            yield from self._line(arm, goal, quat, 1.0, speed=speed)
         yield from self._wait(arm, 3)
 
     def _skill_release(self, step: PAStep) -> Iterator[Target]:
         arm, body = step.arm, step.body
         r = self.env.pred.region(step.target)
-        goal = self._carry_goal(arm, body, r.centre[:2], r.floor + 0.015)
+        xy, _ = self._drop_point(arm, step.target)
+        goal = self._carry_goal(arm, body, xy, r.floor + 0.015)
         yield from self._line(arm, goal, self.layer.quat[arm], 1.0, speed=0.005)
         yield from self._line(arm, goal, self.layer.quat[arm], (1.0, 1 / 3), min_steps=8)
         self.trigger[arm] = 0.0
