@@ -24,12 +24,14 @@ SCENE_CODE_VERSION = code_version_of("maptca.sim.scene", "maptca.sim.objects", "
 def scene(context: AssetExecutionContext, storage: Storage) -> MaterializeResult:
     """Compiled MuJoCo task scene (robot, table, fixtures, objects) of one LH task variant, as MJB and flat XML."""
     task, objects = variant(context.partition_key)
-    model = sim_scene.compile_scene(task, objects)
+    spec = sim_scene.scene_spec(task, objects)
+    xml = spec.to_xml()
+    model = spec.compile()
     if model.nu != NUM_ACTUATORS:
         raise ValueError(f"scene {context.partition_key!r} has nu={model.nu} actuators; expected {NUM_ACTUATORS}")
     with storage.atomic_dir("scene", context.partition_key) as tmp:
         mujoco.mj_saveModel(model, str(tmp / MJB_NAME), None)
-        (tmp / XML_NAME).write_text(_scene_spec(task, objects).to_xml())
+        (tmp / XML_NAME).write_text(xml)
         mjb_hash = hashlib.sha256((tmp / MJB_NAME).read_bytes()).hexdigest()[:16]
     out = storage.path("scene", context.partition_key)
     return MaterializeResult(
@@ -56,25 +58,3 @@ def _objects_table(objects: tuple[str, ...]) -> str:
         o = get_object(name)
         rows.append(f"| {slot} | {o.name} | {o.kind} | {o.shape} | {o.mass:g} |")
     return "\n".join(rows)
-
-
-def _scene_spec(task: str, objects: tuple[str, ...]) -> mujoco.MjSpec:
-    """The MjSpec that ``compile_scene(task, objects)`` compiles, for writing the flattened XML.
-
-    TODO(lead): this mirrors the body of ``maptca.sim.scene.compile_scene``, which returns only the compiled
-    model (a model compiled from a spec cannot be written back as XML: ``mj_saveLastXML`` needs an XML load).
-    Move it into the library as ``scene_spec(task, objects)`` with ``compile_scene = scene_spec(...).compile()``
-    and call that here. tests/test_pipeline.py checks that the XML compiles to the same model as the MJB.
-    """
-    spec = mujoco.MjSpec.from_file(str(sim_scene.scene_path(task)))
-    slots = [s for s in sim_scene.OBJECT_SLOTS if spec.body(s) is not None]
-    for slot, name in zip(slots, objects):
-        obj = get_object(name)
-        geom = spec.geom(f"{slot}_geom")
-        geom.type = sim_scene._GEOM_TYPES[obj.shape]
-        geom.size = list(obj.size) + [0.0] * (3 - len(obj.size))
-        geom.mass = obj.mass
-        geom.rgba = list(obj.rgba)
-        body = spec.body(slot)
-        body.pos = [body.pos[0], body.pos[1], sim_scene.TABLE_TOP + obj.half_height + 0.001]
-    return spec

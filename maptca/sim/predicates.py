@@ -120,11 +120,13 @@ class Predicates:
         return self.region(target).contains_xy(p) and upright and on_surface
 
     def tilt(self, arm: str, body: str = "kettle", target: str = "cup") -> bool:
-        if not self.held(arm, body):
-            return False
+        return self.held(arm, body) and self.pouring()
+
+    def pouring(self) -> bool:
+        """The kettle tilted past the pour angle with its spout tip above and over the cup's mouth."""
         tip = self.data.site_xpos[self.h.site_id["kettle_spout_tip"]]
         mouth = self.data.site_xpos[self.h.site_id["cup_mouth"]]
-        tilted = tilt_of(self.data.xquat[self._body(body)]) >= POUR_ANGLE
+        tilted = tilt_of(self.data.xquat[self._body("kettle")]) >= POUR_ANGLE
         return tilted and float(np.hypot(*(tip[:2] - mouth[:2]))) <= SPOUT_TOL and tip[2] > mouth[2]
 
     def check(self, pa: str, arm: str, body: str, target: str | None) -> bool:

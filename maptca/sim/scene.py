@@ -37,6 +37,11 @@ def compile_scene(task: str, objects: tuple[str, ...] = ()) -> mujoco.MjModel:
 
     An empty `objects` keeps the scene file's own objects.
     """
+    return scene_spec(task, objects).compile()
+
+
+def scene_spec(task: str, objects: tuple[str, ...] = ()) -> mujoco.MjSpec:
+    """The editable spec behind `compile_scene` (``spec.to_xml()`` gives the flattened scene)."""
     spec = mujoco.MjSpec.from_file(str(scene_path(task)))
     slots = [s for s in OBJECT_SLOTS if spec.body(s) is not None]
     if objects and len(objects) != len(slots):
@@ -49,4 +54,4 @@ def compile_scene(task: str, objects: tuple[str, ...] = ()) -> mujoco.MjModel:
         geom.mass = obj.mass
         geom.rgba = list(obj.rgba)
         spec.body(slot).pos = [spec.body(slot).pos[0], spec.body(slot).pos[1], TABLE_TOP + obj.half_height + 0.001]
-    return spec.compile()
+    return spec

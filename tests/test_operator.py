@@ -1,0 +1,35 @@
+"""The scripted operator performs whole LH tasks through the task-space layer and records them."""
+
+import numpy as np
+import pytest
+
+from maptca.sim.env import BimanualEnv, EnvConfig
+from maptca.teleop.scripted import ScriptedOperator, run_pa
+
+
+def test_scripted_operator_completes_a_full_lh1_episode_for_a_fixed_seed():
+    env = BimanualEnv(EnvConfig(task="lh1", action_mode="task"))
+    env.reset(seed=0)
+    ep = ScriptedOperator(env).run_task()
+    assert ep.success, ep.pa_results
+    assert len(ep.pa_results) == 8
+    # the env's own in-order bookkeeping agrees: every reference step latched
+    assert all(env.pa_done.values())
+    # the recording: one frame per control step, with the 44 targets and the 14-number command
+    f = ep.frames[-1]
+    assert f["state"].shape == (88,) and f["action"].shape == (44,) and f["command"].shape == (14,)
+    assert len(ep.frames) == env.steps
+    # both fruits are in the bowl
+    bowl = env.pred.region("bowl")
+    assert bowl.contains(env.pred.pos("obj_a")) and bowl.contains(env.pred.pos("obj_b"))
+
+
+def test_operator_requires_the_task_space_env_and_valid_pa_names():
+    with pytest.raises(ValueError, match="action_mode='task'"):
+        ScriptedOperator(BimanualEnv(EnvConfig(task="lh1")))
+    env = BimanualEnv(EnvConfig(task="lh1", action_mode="task"))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="'tilt' is not part of task 'lh1'.*valid"):
+        run_pa(env, "tilt", "left")
+    with pytest.raises(ValueError, match="unknown arm 'middle'"):
+        run_pa(env, "grasp", "middle")
