@@ -64,6 +64,16 @@ def _cpu_seconds(pids: list[int]) -> float | None:
         return None
 
 
+def _busy_cpu_seconds() -> float | None:
+    """CPU seconds the whole machine has been busy (all processes, all cores; Linux /proc/stat)."""
+    try:
+        with open("/proc/stat") as f:
+            j = [int(x) for x in f.readline().split()[1:]]
+        return (sum(j) - j[3] - j[4]) / os.sysconf("SC_CLK_TCK")   # minus idle and iowait
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="short run (< 60 s)")
@@ -99,32 +109,37 @@ def main(argv: list[str] | None = None) -> dict:
     def vector(k):
         venv.step(_command(k, args.envs))
 
-    def vector_rate() -> tuple[float, float | None]:
-        """Total env steps/s, and the mean share of one core each worker got (contention check)."""
-        c0, t0 = _cpu_seconds(venv.worker_pids), time.perf_counter()
+    def vector_rate() -> tuple[float, float | None, float | None]:
+        """Total env steps/s; the mean share of one core each worker got; and how many cores other processes
+        on the machine used meanwhile (the contention that bounds vector_vs_single on a shared machine)."""
+        c0, b0, p0, t0 = _cpu_seconds(venv.worker_pids), _busy_cpu_seconds(), time.process_time(), time.perf_counter()
         rate = _rate(vector, secs) * args.envs
-        c1, dt = _cpu_seconds(venv.worker_pids), time.perf_counter() - t0
-        share = None if c0 is None or c1 is None else (c1 - c0) / (dt * args.workers)
-        return rate, share
+        c1, b1, p1, dt = _cpu_seconds(venv.worker_pids), _busy_cpu_seconds(), time.process_time(), \
+            time.perf_counter() - t0
+        if None in (c0, c1, b0, b1):
+            return rate, None, None
+        return rate, (c1 - c0) / (dt * args.workers), max(0.0, ((b1 - b0) - (c1 - c0) - (p1 - p0)) / dt)
 
     vector(0)   # warm up the pipes
     res = {"physics": [], "single": [], "vector": [], "single_after": []}
-    shares = []
+    shares, others = [], []
     load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     try:
         for r in range(rounds):
             p = _rate(physics, secs)
             s = _rate(single, secs)
-            v, share = vector_rate()
+            v, share, other = vector_rate()
             if share is not None:
                 shares.append(share)
+                others.append(other)
             s2 = _rate(single, secs)
             for key, val in zip(res, (p, s, v, s2)):
                 res[key].append(val)
             print(f"[sim_throughput] round {r + 1}/{rounds}: physics {p:8.1f}/s  single {s:8.1f}/s  "
                   f"vector {v:8.1f}/s  single(after) {s2:8.1f}/s  "
                   f"single/physics {s / p:.3f}  vector/single {v / ((s + s2) / 2):.3f}"
-                  + (f"  worker core share {share:.2f}" if share is not None else ""), flush=True)
+                  + (f"  worker core share {share:.2f}, other load {other:.2f} cores" if share is not None
+                     else ""), flush=True)
     finally:
         venv.close()
 
@@ -144,6 +159,7 @@ def main(argv: list[str] | None = None) -> dict:
         # < ~0.9 means the workers did not get whole cores (other load on the machine): vector_vs_single is
         # then bounded by the machine, not by VectorEnv
         "vector_worker_core_share": round(statistics.median(shares), 3) if shares else None,
+        "other_load_cores_during_vector": round(statistics.median(others), 3) if others else None,
         "targets": TARGETS,
     }
     out["targets_met"] = {k: bool(out[k] >= t) for k, t in TARGETS.items()}

@@ -30,10 +30,13 @@ CONFIG_TAG = "maptca/config_hashes"   # run tag: JSON {asset key: hash of the co
 
 
 def ensure_dagster_home() -> Path:
-    """Resolves $DAGSTER_HOME (default ./.dagster_home), creating it and an empty dagster.yaml if missing."""
+    """Resolves $DAGSTER_HOME (default ./.dagster_home), creating it and a dagster.yaml if missing (telemetry
+    off: these machines are offline)."""
     home = Path(os.environ.get("DAGSTER_HOME") or ".dagster_home").resolve()
     home.mkdir(parents=True, exist_ok=True)
-    (home / "dagster.yaml").touch(exist_ok=True)
+    cfg = home / "dagster.yaml"
+    if not cfg.exists():
+        cfg.write_text("telemetry:\n  enabled: false\n")
     os.environ["DAGSTER_HOME"] = str(home)
     return home
 
