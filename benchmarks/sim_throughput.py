@@ -89,9 +89,7 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = EnvConfig(task=args.task, action_mode="task")
     env = BimanualEnv(cfg)
     env.reset(seed=0)
-    phys = BimanualEnv(cfg)          # a separate copy, so physics-only stepping never disturbs env's episode
-    phys.reset(seed=0)
-    m, d, substeps = phys.model, phys.data, phys.substeps
+    m, d, substeps = env.model, env.data, env.substeps   # (a) steps the env's own model/data; ctrl stays put
     t0 = time.perf_counter()
     venv = VectorEnv(cfg, args.envs, num_workers=args.workers)
     venv.reset(seed=0)

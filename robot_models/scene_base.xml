@@ -12,7 +12,7 @@
       <geom contype="1" conaffinity="14" friction="0.8 0.02 0.002" condim="3" solref="0.004 1"/>
     </default>
     <default class="object">
-      <geom contype="2" conaffinity="15" friction="1.2 0.02 0.002" condim="4" solref="0.004 1"
+      <geom contype="2" conaffinity="15" friction="1.2 0.02 0.002" condim="6" solref="0.004 1"
             solimp="0.95 0.99 0.001"/>
     </default>
     <default class="zone"><geom contype="0" conaffinity="0" type="cylinder" group="1"/></default>

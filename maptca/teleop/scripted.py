@@ -29,6 +29,7 @@ from maptca.teleop.grasp import GraspPlan, plan_grasp
 
 Target = tuple[np.ndarray, np.ndarray, float]   # site position, orientation, trigger closure
 CARRY_CLEARANCE = 0.05   # m above a target's rim while carrying
+RELEASE_DROP = 0.03      # m: objects are let go this far above the container floor (fingers stay clear of it)
 SPEED = 0.012            # m per control step in free motion (0.3 m/s)
 PRE_SYNERGY = np.array([0.0, 1 / 3, 2 / 3, 1.0])
 POUR_ROLL = np.deg2rad(70)
@@ -221,7 +222,7 @@ class ScriptedOperator:
         arm, body = step.arm, step.body
         r = self.env.pred.region(step.target)
         xy, _ = self._drop_point(arm, step.target)
-        goal = self._carry_goal(arm, body, xy, r.floor + 0.015)
+        goal = self._carry_goal(arm, body, xy, r.floor + RELEASE_DROP)
         yield from self._line(arm, goal, self.layer.quat[arm], 1.0, speed=0.005)
         yield from self._line(arm, goal, self.layer.quat[arm], (1.0, 1 / 3), min_steps=8)
         self.trigger[arm] = 0.0
