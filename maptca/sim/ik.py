@@ -16,6 +16,8 @@ from maptca.sim.geometry import quat_to_mat
 from maptca.sim.robot import ARM_JOINTS, check_arm
 
 TWO_PI = 2 * np.pi
+# joint-space distance used to pick the branch nearest the current joints (wrists count less)
+_BRANCH_WEIGHTS = np.array([1, 1, 1, 0.5, 0.5, 0.3])
 
 
 class ArmIK:
@@ -63,17 +65,16 @@ class ArmIK:
         T = np.eye(4)
         T[:3, :3] = self.base_R.T @ R_fl
         T[:3, 3] = self.base_R.T @ (p_fl - self.base_p)
-        best, best_cost = None, np.inf
-        for sol in ur_analytic_ik.ur3.inverse_kinematics(T):
-            if not np.all(np.isfinite(sol)):
-                continue
-            # unwrap each joint to the 2-pi copy nearest the current value, then require the limits
-            q = sol + TWO_PI * np.round((q_arm - sol) / TWO_PI)
-            if np.any(q < self.lo) or np.any(q > self.hi):
-                q = np.where(q < self.lo, q + TWO_PI, np.where(q > self.hi, q - TWO_PI, q))
-                if np.any(q < self.lo) or np.any(q > self.hi):
-                    continue
-            cost = float(np.sum((q - q_arm) ** 2 * np.array([1, 1, 1, 0.5, 0.5, 0.3])))
-            if cost < best_cost:
-                best, best_cost = q, cost
-        return best
+        sols = np.asarray(ur_analytic_ik.ur3.inverse_kinematics(T), dtype=float).reshape(-1, 6)   # (<=8, 6)
+        sols = sols[np.all(np.isfinite(sols), axis=1)]
+        if len(sols) == 0:
+            return None
+        # unwrap each joint to the 2-pi copy nearest the current value, then fold back into the limits
+        q = sols + TWO_PI * np.round((q_arm - sols) / TWO_PI)
+        q = np.where(q < self.lo, q + TWO_PI, np.where(q > self.hi, q - TWO_PI, q))
+        ok = np.all((q >= self.lo) & (q <= self.hi), axis=1)
+        if not ok.any():
+            return None
+        q = q[ok]
+        cost = ((q - q_arm) ** 2 * _BRANCH_WEIGHTS).sum(axis=1)
+        return q[int(np.argmin(cost))]

@@ -32,7 +32,8 @@ class Predicates:
     def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, handles: SceneHandles):
         self.model, self.data, self.h = model, data, handles
         self.rest_z: dict[str, float] = {}
-        self._pairs: set[tuple[int, int]] = set()
+        self._pairs: list[tuple[int, int]] = []
+        self._sets: dict[int, frozenset] = {}
         self._geom_body = model.geom_bodyid
 
     # --- state ------------------------------------------------------------------------------------------
@@ -42,16 +43,19 @@ class Predicates:
 
     def refresh(self) -> None:
         n = self.data.ncon
-        if n == 0:
-            self._pairs = set()
-            return
-        g1 = self.data.contact.geom1[:n]
-        g2 = self.data.contact.geom2[:n]
-        self._pairs = set(zip(g1.tolist(), g2.tolist())) | set(zip(g2.tolist(), g1.tolist()))
+        self._pairs = list(zip(self.data.contact.geom1[:n].tolist(), self.data.contact.geom2[:n].tolist())) if n else []
+
+    def _set(self, geoms: np.ndarray) -> frozenset:
+        key = id(geoms)
+        s = self._sets.get(key)
+        if s is None:
+            s = self._sets[key] = frozenset(int(g) for g in geoms)
+        return s
 
     def touching(self, geoms_a: np.ndarray, geoms_b: np.ndarray) -> bool:
-        pairs = self._pairs
-        return any((int(a), int(b)) in pairs for a in geoms_a for b in geoms_b)
+        """Whether any geom of A is in contact with any geom of B (as of the last `refresh`)."""
+        a, b = self._set(geoms_a), self._set(geoms_b)
+        return any((g1 in a and g2 in b) or (g2 in a and g1 in b) for g1, g2 in self._pairs)
 
     def pos(self, body: str) -> np.ndarray:
         return self.data.xpos[self._body(body)]

@@ -53,8 +53,10 @@ class TaskSpaceLayer:
 
     def hand_targets(self, arm: str, closure: float) -> np.ndarray:
         c, P = self.synergy[arm]
-        x = float(np.clip(closure, 0.0, 1.0))
-        return np.array([np.interp(x, c, P[:, j]) for j in range(P.shape[1])])
+        x = float(np.clip(closure, c[0], c[-1]))
+        k = int(np.clip(np.searchsorted(c, x) - 1, 0, len(c) - 2))
+        w = (x - c[k]) / (c[k + 1] - c[k])
+        return (1 - w) * P[k] + w * P[k + 1]
 
     def set_pose(self, arm: str, pos: np.ndarray, quat: np.ndarray) -> bool:
         """Moves one arm's target to an absolute pose; False (and no change) when IK has no solution."""

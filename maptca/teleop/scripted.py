@@ -404,6 +404,8 @@ def run_pa(env: BimanualEnv, pa: str, arm: str, body: str | None = None, target:
     plan = reference_plan(env.config.task)
     mine = [s for s in plan if s.arm == arm and (body is None or s.body == body)]
     if pa == "pull":
+        if env.h.drawer_qpos < 0:
+            raise ValueError(f"PA 'pull' needs the drawer of task 'lh2'; task {env.config.task!r} has none")
         return ScriptedOperator(env).run_steps((PAStep(arm, "pull", "drawer"),), record)
     idx = next((i for i, s in enumerate(mine) if s.pa == pa), None)
     if idx is None:
