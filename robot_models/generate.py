@@ -36,7 +36,6 @@ FINGER_SPLAY = {"ff": math.radians(5), "mf": 0.0, "rf": math.radians(-5)}
 FINGER_LEN = [0.0164, 0.054, 0.0384, 0.0267]               # j0->j1, j1->j2, j2->j3, j3->tip
 FINGER_RANGE = [(-0.47, 0.47), (-0.196, 1.61), (-0.174, 1.709), (-0.227, 1.618)]
 THUMB_BASE = (-0.018, 0.019, -0.046)
-THUMB_LEN = [0.0, 0.0177, 0.0514, 0.0423]
 THUMB_RANGE = [(0.263, 1.396), (-0.105, 1.163), (-0.189, 1.644), (-0.162, 1.719)]
 FINGER_RADIUS = 0.0115
 TIP_RADIUS = 0.012
@@ -76,7 +75,7 @@ def _finger_xml(side: str, name: str, indent: str) -> str:
     out = [f'{indent}<body name="{p}_base" pos="{_f(*_mirror(side, (0, y, 0)))}" quat="{_f(*_quat_x(splay))}">']
     # j0 abducts about the palm normal; j1..j3 flex toward the palm face (-x)
     axes = [_mirror_axis(side, (1, 0, 0))] + [_mirror_axis(side, (0, -1, 0))] * 3
-    lengths = [L[0], L[1], L[2], L[3]]
+    lengths = FINGER_LEN
     depth = indent
     for j in range(4):
         depth += "  "
@@ -105,7 +104,6 @@ def _thumb_xml(side: str, indent: str) -> str:
     # front of the palm face, j1 twists it about its own axis, j2/j3 curl it toward the fingers (+z).
     axes = [_mirror_axis(side, (0, 0, 1)), _mirror_axis(side, (0, 1, 0)),
             _mirror_axis(side, (1, 0, 0)), _mirror_axis(side, (1, 0, 0))]
-    L = THUMB_LEN + [0.0]
     out = [f'{indent}<body name="{p}_base" pos="{_f(*_mirror(side, THUMB_BASE))}">']
     depth = indent
     tip_len = 0.0423
@@ -176,7 +174,6 @@ def _arm_xml(side: str) -> str:
         pos, quat = (a, 0, d), _quat_x(alpha)
         depth = d2
     out.append(f'{depth}<site name="{side}_flange" pos="0 0 0" size="0.005"/>')
-    out[-1] = out[-1]  # flange site sits at link6's end, where the hand mounts
     # the hand mounts on the flange: (0, 0, d6) in link 6
     out.append(f'{depth}<body name="{side}_hand" pos="0 0 {UR3_DH[5][1]}">')
     out.append(_hand_xml(side, depth + "  "))

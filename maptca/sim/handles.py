@@ -57,10 +57,10 @@ class SceneHandles:
             sites[mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, s)] = s
         dj = _id(model, mujoco.mjtObj.mjOBJ_JOINT, "drawer_slide")
         table = _id(model, mujoco.mjtObj.mjOBJ_GEOM, "table_top")
-        table_z = float(model.geom_pos[table][2] + model.geom_size[table][2]) if table >= 0 else 0.0
+        if table < 0:
+            raise ValueError("scene has no 'table_top' geom")
         # the table geom sits in a body at the table's centre height
-        tb = model.geom_bodyid[table]
-        table_z = float(model.body_pos[tb][2] + model.geom_size[table][2])
+        table_z = float(model.body_pos[model.geom_bodyid[table]][2] + model.geom_size[table][2])
         return cls(
             robot=RobotIndex.from_model(model), table_z=table_z,
             task_bodies=tuple(b for b in task_bodies if b not in ("bowl", "cabinet")),

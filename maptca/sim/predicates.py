@@ -77,14 +77,15 @@ class Predicates:
 
     # --- primitives ---------------------------------------------------------------------------------------
     def held(self, arm: str, body: str) -> bool:
-        g = self.h.body_geoms[body] if body in self.h.body_geoms else self._missing(body)
+        g = self._geoms(body)
         return self.touching(self.h.thumb_geoms[arm], g) and self.touching(self.h.finger_geoms[arm], g)
 
     def touched_by(self, arm: str, body: str) -> bool:
-        return self.touching(self.h.hand_geoms[arm], self.h.body_geoms[body])
+        return self.touching(self.h.hand_geoms[arm], self._geoms(body))
 
-    def _missing(self, body):
-        raise ValueError(f"unknown object {body!r} in this scene; valid objects: {list(self.h.task_bodies)}")
+    def _geoms(self, body: str) -> np.ndarray:
+        self._body(body)   # raises the unknown-object error
+        return self.h.body_geoms[body]
 
     def drawer_opening(self) -> float:
         if self.h.drawer_qpos < 0:

@@ -57,12 +57,6 @@ def check_arm(arm: str) -> int:
     return ARMS.index(arm)
 
 
-def hand_posture(closure: float) -> np.ndarray:
-    """Hand joint targets for a closure in [0, 1] (0 open, 1 the full power grasp)."""
-    c = float(np.clip(closure, 0.0, 1.0))
-    return HAND_OPEN + c * (HAND_CLOSED - HAND_OPEN)
-
-
 @dataclass(frozen=True)
 class RobotIndex:
     """Addresses of the robot's joints and actuators in one compiled model (scenes differ in objects)."""

@@ -29,7 +29,9 @@ class TaskSpaceLayer:
         self.quat = {arm: np.array([1.0, 0, 0, 0]) for arm in ARMS}
         self.closure = {arm: 0.0 for arm in ARMS}
         # hand synergy per arm: closure keyframes (K,) and hand postures (K, 16), linearly interpolated
-        self.synergy = {arm: (np.array([0.0, 1.0]), np.stack([HAND_OPEN, HAND_CLOSED])) for arm in ARMS}
+        self.synergy: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for arm in ARMS:
+            self.reset_synergy(arm)
         self.joints = np.zeros(2 * 22)
         self._tmp = np.zeros(4)
 
@@ -40,7 +42,11 @@ class TaskSpaceLayer:
             p, R = self.ik[arm].forward(self.joints[arm_slice(arm)])
             self.pos[arm], self.quat[arm] = p, mat_to_quat(R)
             self.closure[arm] = 0.0
-            self.synergy[arm] = (np.array([0.0, 1.0]), np.stack([HAND_OPEN, HAND_CLOSED]))
+            self.reset_synergy(arm)
+
+    def reset_synergy(self, arm: str) -> None:
+        """The default closure map: open hand at 0, full power grasp (a fist when empty) at 1."""
+        self.synergy[arm] = (np.array([0.0, 1.0]), np.stack([HAND_OPEN, HAND_CLOSED]))
 
     def set_synergy(self, arm: str, closures: np.ndarray, postures: np.ndarray) -> None:
         """Replaces one hand's closure -> posture map (a grasp-type preset, as on a teleoperation trigger)."""

@@ -135,6 +135,3 @@ def plan_grasp(obj: ObjectSpec, obj_pos: np.ndarray, obj_yaw: float, base_pos: n
                      hand_pre=_hand(FINGERS_PRE, thumb_pre), hand_fingers=_hand(FINGERS_CLOSED, thumb_pre),
                      hand_closed=_hand(FINGERS_CLOSED, thumb_in))
 
-
-def open_hand() -> np.ndarray:
-    return HAND_OPEN.copy()

@@ -22,7 +22,7 @@ from maptca.sim.env import BimanualEnv
 from maptca.sim.geometry import mat_to_quat, palm_down_quat, quat_to_mat, slerp, yaw_of
 from maptca.sim.objects import ObjectSpec, get_object
 from maptca.sim.plans import PAStep, reference_plan
-from maptca.sim.robot import ARMS, HAND_OPEN, HOME_ARM, check_arm
+from maptca.sim.robot import ARMS, HAND_CLOSED, HAND_OPEN, HOME_ARM, check_arm
 from maptca.sim.targets import POUR_HEIGHT, POUR_SPOT
 from maptca.sim.task_space import CMD_PER_ARM, MAX_DPOS
 from maptca.teleop.grasp import GraspPlan, plan_grasp
@@ -71,6 +71,8 @@ class ScriptedOperator:
         self.trigger = {arm: 0.0 for arm in ARMS}
         self.episode: Episode | None = None
         self.slot_objects = dict(zip(("obj_a", "obj_b"), env.objects))
+        self.pour_yaw: dict[str, float] = {}   # arm -> hand heading while it is tilted in a pour
+        self._last_obs = env._obs()
 
     # --- scene queries -----------------------------------------------------------------------------------
     def _pos(self, body: str) -> np.ndarray:
@@ -102,8 +104,9 @@ class ScriptedOperator:
             mujoco.mju_quat2Vel(rv, qerr, 1.0)
             c[3:6] = rv
             c[6] = closure
-        obs_before = self.env._obs()
+        obs_before = self._last_obs
         obs, _, _, _, info = self.env.step(cmd)
+        self._last_obs = obs
         if self.episode is not None:
             self.episode.frames.append({
                 "state": obs_before["state"], "environment_state": obs_before["environment_state"],
@@ -232,18 +235,11 @@ class ScriptedOperator:
         yield from self._wait(arm, 5)
 
     def _skill_hold(self, step: PAStep) -> Iterator[Target]:
-        if step.body == "kettle":
-            # back upright after the pour, still holding
-            yaw = yaw_of(self.layer.quat[step.arm]) if False else None
         arm = step.arm
-        if self._roll.get(arm):
-            q = palm_down_quat(self._roll_yaw[arm])
-            yield from self._line(arm, self.layer.pos[arm], q, 1.0, min_steps=15)
-            self._roll[arm] = 0.0
+        yaw = self.pour_yaw.pop(arm, None)
+        if yaw is not None:   # after a pour: back upright, still holding
+            yield from self._line(arm, self.layer.pos[arm], palm_down_quat(yaw), 1.0, min_steps=15)
         yield from self._wait(arm, 15)
-
-    _roll: dict = {}
-    _roll_yaw: dict = {}
 
     def _skill_tilt(self, step: PAStep) -> Iterator[Target]:
         arm = step.arm
@@ -251,7 +247,7 @@ class ScriptedOperator:
         tip_id, mouth_id = env.h.site_id["kettle_spout_tip"], env.h.site_id["cup_mouth"]
         R = quat_to_mat(self.layer.quat[arm])
         yaw = float(np.arctan2(R[1, 2], R[0, 2]))   # the hand axis (palm z) heading
-        self._roll_yaw = {**self._roll_yaw, arm: yaw}
+        self.pour_yaw[arm] = yaw
         # roll about the hand axis; the sign that turns the spout (+y of the kettle) downward
         sign = -1.0 if arm == "right" else 1.0
         n = 40
@@ -264,7 +260,6 @@ class ScriptedOperator:
             err[2] = (mouth[2] + 0.05) - tip[2]
             pos = self.layer.pos[arm] + np.clip(0.35 * err, -0.01, 0.01)
             yield pos, q, 1.0
-        self._roll = {**self._roll, arm: sign * POUR_ROLL}
         yield from self._wait(arm, 5)
 
     def _skill_push(self, step: PAStep) -> Iterator[Target]:
@@ -276,13 +271,10 @@ class ScriptedOperator:
         else:
             yield from self._push_tray(arm, body, step.target)
 
-    def _fist(self, arm: str) -> None:
-        from maptca.sim.robot import HAND_CLOSED
-        self.layer.set_synergy(arm, np.array([0.0, 1.0]), np.stack([HAND_OPEN, HAND_CLOSED]))
 
     def _push_drawer(self, arm: str) -> Iterator[Target]:
         env = self.env
-        self._fist(arm)
+        self.layer.reset_synergy(arm)
         handle = env.data.site_xpos[env.h.site_id["drawer_handle"]].copy()
         quat = palm_down_quat(0.0)
         # knuckles of the fist face +x; start behind the handle at its height
@@ -297,7 +289,7 @@ class ScriptedOperator:
 
     def _push_tray(self, arm: str, body: str, target: str) -> Iterator[Target]:
         env = self.env
-        self._fist(arm)
+        self.layer.reset_synergy(arm)
         zone = env.pred.region(target).centre
         tray = self._pos(body)
         direction = np.append((zone - tray)[:2], 0.0)
@@ -327,7 +319,6 @@ class ScriptedOperator:
     def _skill_pull(self, step: PAStep) -> Iterator[Target]:
         env = self.env
         arm = step.arm
-        from maptca.sim.robot import HAND_CLOSED
         hook = np.stack([HAND_OPEN, 0.5 * (HAND_OPEN + HAND_CLOSED)])
         hook[:, 12:] = HAND_OPEN[12:]    # thumb stays out of the way
         self.layer.set_synergy(arm, np.array([0.0, 1.0]), hook)
@@ -349,6 +340,7 @@ class ScriptedOperator:
     def run_steps(self, steps: tuple[PAStep, ...], record: bool = True, max_steps: int = 2500) -> Episode:
         """Runs plan steps with both arms concurrently; returns the recorded episode."""
         env = self.env
+        self._last_obs = env._obs()
         self.episode = Episode(env.config.task) if record else None
         ep = self.episode or Episode(env.config.task)
         queues = {arm: [s for s in steps if s.arm == arm] for arm in ARMS}
@@ -356,14 +348,18 @@ class ScriptedOperator:
         current: dict[str, tuple[PAStep, Iterator[Target], int] | None] = {arm: None for arm in ARMS}
         idle = {arm: self._wait_forever(arm) for arm in ARMS}
         known = {s.key for s in steps}
+
+        def start_next(arm: str) -> None:
+            if current[arm] is None and queues[arm]:
+                nxt = queues[arm][0]
+                if all(a in done or a not in known for a in nxt.after):
+                    queues[arm].pop(0)
+                    current[arm] = (nxt, self.skill(nxt), len(ep.frames))
+
         for _ in range(max_steps):
             targets = {}
             for arm in ARMS:
-                if current[arm] is None and queues[arm]:
-                    nxt = queues[arm][0]
-                    if all(a in done or a not in known for a in nxt.after):
-                        queues[arm].pop(0)
-                        current[arm] = (nxt, self.skill(nxt), len(ep.frames))
+                start_next(arm)
                 tgt = None
                 while current[arm] is not None and tgt is None:
                     s, gen, first = current[arm]
@@ -374,11 +370,7 @@ class ScriptedOperator:
                         ep.pa_spans[s.key] = (first, max(first, len(ep.frames) - 1))
                         done.add(s.key)
                         current[arm] = None
-                        if queues[arm]:
-                            nxt = queues[arm][0]
-                            if all(a in done or a not in known for a in nxt.after):
-                                queues[arm].pop(0)
-                                current[arm] = (nxt, self.skill(nxt), len(ep.frames))
+                        start_next(arm)
                 targets[arm] = tgt if tgt is not None else next(idle[arm])
             if all(current[a] is None and not queues[a] for a in ARMS):
                 break
