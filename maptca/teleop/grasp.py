@@ -118,7 +118,9 @@ def plan_grasp(obj: ObjectSpec, obj_pos: np.ndarray, obj_yaw: float, base_pos: n
     top = obj_pos[2] + hz
     palm_face_z = top + CLEARANCE                       # world height of the palm face
     # object centre in the palm frame: below the palm face, near side at NEAR_SIDE_Z along the hand
-    centre_palm = np.array([PALM_FACE - CLEARANCE - hz, THUMB_LINE_Y, NEAR_SIDE_Z + r_axis])
+    # the left hand mirrors the right through the palm x-z plane, so its thumb line is at -y
+    thumb_y = THUMB_LINE_Y if side == "right" else -THUMB_LINE_Y
+    centre_palm = np.array([PALM_FACE - CLEARANCE - hz, thumb_y, NEAR_SIDE_Z + r_axis])
     # world = site_pos + R (p_palm - site_in_palm); R maps palm x->world z, palm z->zdir, palm y->ydir
     off = centre_palm - SITE_IN_PALM
     object_in_site = off[0] * np.array([0, 0, 1.0]) + off[1] * ydir + off[2] * zdir
