@@ -23,11 +23,11 @@
     </body>
     <body name="obj_a" pos="0.22 0.3 0.7310">
       <freejoint name="obj_a_free"/>
-      <geom name="obj_a_geom" class="object" type="box" size="0.035 0.03 0.03" mass="0.1" rgba="0.8 0.6 0.35 1"/>
+      <geom name="obj_a_geom" class="object" type="box" size="0.03 0.035 0.03" mass="0.1" rgba="0.8 0.6 0.35 1"/>
     </body>
     <body name="obj_b" pos="0.22 -0.3 0.7170">
       <freejoint name="obj_b_free"/>
-      <geom name="obj_b_geom" class="object" type="box" size="0.045 0.028 0.016" mass="0.12" rgba="0.9 0.9 1 1"/>
+      <geom name="obj_b_geom" class="object" type="box" size="0.028 0.045 0.016" mass="0.12" rgba="0.9 0.9 1 1"/>
     </body>
   </worldbody>
 </mujoco>

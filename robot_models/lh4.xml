@@ -19,7 +19,7 @@
     </body>
     <body name="obj_b" pos="0.2 -0.3 0.7340">
       <freejoint name="obj_b_free"/>
-      <geom name="obj_b_geom" class="object" type="ellipsoid" size="0.045 0.034 0.033" mass="0.17" rgba="0.75 0.8 0.25 1"/>
+      <geom name="obj_b_geom" class="object" type="ellipsoid" size="0.034 0.045 0.033" mass="0.17" rgba="0.75 0.8 0.25 1"/>
     </body>
   </worldbody>
 </mujoco>

@@ -1,6 +1,8 @@
 """The object catalogue: every graspable object of the paper's Table I, and the seen/unseen split.
 
-Sizes are half-extents in metres (MuJoCo's convention), masses in kilograms, taken from typical
+Sizes are half-extents in metres (MuJoCo's convention), with the object's own x axis along its narrower
+horizontal side (objects are laid out with that side facing the robot, as a person would set them out for a
+hand to close across), masses in kilograms, taken from typical
 household specimens (a 75 mm apple, a 340 g SPAM can, a DUPLO-like brick). Shapes are single primitives so
 that contacts stay cheap: fruits are spheres or ellipsoids, household items boxes or cylinders.
 
@@ -62,19 +64,19 @@ CATALOGUE: dict[str, ObjectSpec] = {
     o.name: o
     for o in [
         # fruits (LH#1, LH#4)
-        ObjectSpec("strawberry", "fruit", "ellipsoid", (0.027, 0.024, 0.023), 0.035, (0.85, 0.1, 0.15, 1)),
-        ObjectSpec("pear", "fruit", "ellipsoid", (0.045, 0.034, 0.033), 0.17, (0.75, 0.8, 0.25, 1)),
+        ObjectSpec("strawberry", "fruit", "ellipsoid", (0.024, 0.027, 0.023), 0.035, (0.85, 0.1, 0.15, 1)),
+        ObjectSpec("pear", "fruit", "ellipsoid", (0.034, 0.045, 0.033), 0.17, (0.75, 0.8, 0.25, 1)),
         ObjectSpec("orange", "fruit", "sphere", (0.037,), 0.15, (1.0, 0.55, 0.05, 1)),
-        ObjectSpec("lemon", "fruit", "ellipsoid", (0.038, 0.028, 0.028), 0.10, (1.0, 0.9, 0.2, 1)),
+        ObjectSpec("lemon", "fruit", "ellipsoid", (0.028, 0.038, 0.028), 0.10, (1.0, 0.9, 0.2, 1)),
         ObjectSpec("apple", "fruit", "sphere", (0.036,), 0.18, (0.7, 0.1, 0.1, 1)),
         ObjectSpec("peach", "fruit", "sphere", (0.033,), 0.15, (1.0, 0.7, 0.5, 1)),
         # household items (LH#2)
-        ObjectSpec("soap", "household", "box", (0.045, 0.028, 0.016), 0.12, (0.9, 0.9, 1.0, 1)),
+        ObjectSpec("soap", "household", "box", (0.028, 0.045, 0.016), 0.12, (0.9, 0.9, 1.0, 1)),
         ObjectSpec("cleanser", "household", "cylinder", (0.028, 0.05), 0.25, (0.2, 0.5, 0.9, 1)),
         ObjectSpec("bottle", "household", "cylinder", (0.026, 0.055), 0.20, (0.3, 0.8, 0.6, 1)),
-        ObjectSpec("box", "household", "box", (0.035, 0.03, 0.03), 0.10, (0.8, 0.6, 0.35, 1)),
-        ObjectSpec("spam", "household", "box", (0.05, 0.028, 0.042), 0.34, (0.2, 0.3, 0.7, 1)),
-        ObjectSpec("brick_toy", "household", "box", (0.032, 0.024, 0.02), 0.03, (0.95, 0.15, 0.1, 1)),
+        ObjectSpec("box", "household", "box", (0.03, 0.035, 0.03), 0.10, (0.8, 0.6, 0.35, 1)),
+        ObjectSpec("spam", "household", "box", (0.028, 0.05, 0.042), 0.34, (0.2, 0.3, 0.7, 1)),
+        ObjectSpec("brick_toy", "household", "box", (0.024, 0.032, 0.02), 0.03, (0.95, 0.15, 0.1, 1)),
     ]
 }
 

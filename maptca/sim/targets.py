@@ -14,7 +14,8 @@ POUR_HEIGHT = 0.10                   # cup bottom above the table while pouring
 
 @dataclass(frozen=True)
 class Region:
-    """A target region: centre (3,), half extents along its x/y (or a radius), floor and top heights."""
+    """A target region: centre (3,), half extents along its x/y (or a radius), floor and top heights, and
+    the height a carried object must clear to get in (a drawer's front stands above its walls)."""
 
     centre: np.ndarray
     half: tuple[float, float] | None
@@ -22,6 +23,11 @@ class Region:
     yaw: float
     floor: float
     top: float
+    clear: float = 0.0
+
+    @property
+    def entry_height(self) -> float:
+        return max(self.top, self.clear)
 
     def contains_xy(self, p: np.ndarray, margin: float = 0.0) -> bool:
         d = np.asarray(p[:2]) - self.centre[:2]
@@ -51,8 +57,10 @@ def region(model: mujoco.MjModel, data: mujoco.MjData, target: str, table_z: flo
         return Region(data.xpos[b].copy(), None, 0.065, 0.0, table_z, table_z + 0.045)
     if target == "drawer":
         b = body("drawer")
+        front = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "drawer_front")
+        front_top = float(data.geom_xpos[front][2] + model.geom_size[front][2])
         return Region(data.xpos[b].copy(), (0.075, 0.12), None, _yaw(data.xmat[b]), data.xpos[b][2],
-                      data.xpos[b][2] + 0.06)
+                      data.xpos[b][2] + 0.06, clear=front_top)
     if target == "tray":
         b = body("tray")
         return Region(data.xpos[b].copy(), (0.08, 0.115), None, _yaw(data.xmat[b]), data.xpos[b][2] - 0.005,

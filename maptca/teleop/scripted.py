@@ -28,13 +28,14 @@ from maptca.sim.task_space import CMD_PER_ARM, MAX_DPOS
 from maptca.teleop.grasp import GraspPlan, plan_grasp
 
 Target = tuple[np.ndarray, np.ndarray, float]   # site position, orientation, trigger closure
-CARRY_CLEARANCE = 0.05   # m above a target's rim while carrying
+CARRY_CLEARANCE = 0.03   # m above a target's rim (or a drawer's front) while carrying
 RELEASE_DROP = 0.03      # m: objects are let go this far above the container floor (fingers stay clear of it)
 SPEED = 0.012            # m per control step in free motion (0.3 m/s)
+CARRY_SPEED = 0.008      # m per control step with an object in the hand (0.2 m/s)
 PRE_SYNERGY = np.array([0.0, 1 / 3, 2 / 3, 1.0])
 POUR_ROLL = np.deg2rad(70)
 # per-arm drop point in shared containers: (dx, dy toward the arm's own side) from the centre, m
-DROP_OFFSETS = {"bowl": (0.0, 0.025), "drawer": (-0.03, 0.06), "tray": (-0.01, 0.055)}
+DROP_OFFSETS = {"bowl": (0.0, 0.025), "drawer": (-0.04, 0.06), "tray": (-0.01, 0.055)}
 
 
 @dataclass
@@ -166,8 +167,8 @@ class ScriptedOperator:
         yield from self._line(arm, plan.site_pos, plan.quat, (1 / 3, 2 / 3), min_steps=12)
         yield from self._line(arm, plan.site_pos, plan.quat, (2 / 3, 1.0), min_steps=10)
         self.trigger[arm] = 1.0
-        yield from self._wait(arm, 4)
-        yield from self._line(arm, plan.site_pos + np.array([0, 0, 0.05]), plan.quat, 1.0, speed=0.004)
+        yield from self._wait(arm, 8)   # let the squeeze build before the object has to carry its weight
+        yield from self._line(arm, plan.site_pos + np.array([0, 0, 0.05]), plan.quat, 1.0, speed=0.003)
         yield from self._wait(arm, 3)
 
     def _skill_lift(self, step: PAStep) -> Iterator[Target]:
@@ -213,13 +214,20 @@ class ScriptedOperator:
             bottom = self.env.h.table_z + POUR_HEIGHT
             xy, quat = POUR_SPOT, self.layer.quat[arm].copy()
         else:
-            bottom = max(r.top + CARRY_CLEARANCE, self._bottom(body))
+            bottom = max(r.entry_height + CARRY_CLEARANCE, self._bottom(body))
             xy, quat = self._drop_point(arm, step.target)
-        # closed loop: re-aim twice as the object settles in the hand during the motion
-        for speed in (SPEED, 0.004, 0.004):
-            goal = self._carry_goal(arm, body, xy, bottom, quat)
-            yield from self._line(arm, goal, quat, 1.0, speed=speed)
-        yield from self._wait(arm, 3)
+        yield from self._line(arm, self._carry_goal(arm, body, xy, bottom, quat), quat, 1.0, speed=CARRY_SPEED)
+        yield from self._settle_over(arm, body, xy, bottom, quat)
+
+    def _settle_over(self, arm: str, body: str, xy: np.ndarray, bottom: float, quat: np.ndarray,
+                     tol: float = 0.008, passes: int = 5) -> Iterator[Target]:
+        """Closed loop: the object shifts in the hand while it is carried, so re-aim from where it really is
+        until it hangs within `tol` of xy."""
+        for _ in range(passes):
+            yield from self._wait(arm, 3)
+            if float(np.hypot(*(self._pos(body)[:2] - xy))) < tol:
+                return
+            yield from self._line(arm, self._carry_goal(arm, body, xy, bottom, quat), quat, 1.0, speed=0.004)
 
     def _skill_release(self, step: PAStep) -> Iterator[Target]:
         arm, body = step.arm, step.body
