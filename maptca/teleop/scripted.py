@@ -35,6 +35,7 @@ CARRY_SPEED = 0.008      # m per control step with an object in the hand (0.2 m/
 PRE_SYNERGY = np.array([0.0, 1 / 3, 2 / 3, 1.0])
 POUR_ROLL = np.deg2rad(70)
 # per-arm drop point in shared containers: (dx, dy toward the arm's own side) from the centre, m
+MOVABLE_CONTAINERS = ("drawer", "tray")
 DROP_OFFSETS = {"bowl": (0.0, 0.025), "drawer": (-0.04, 0.06), "tray": (-0.01, 0.055)}
 
 
@@ -216,7 +217,12 @@ class ScriptedOperator:
         else:
             bottom = max(r.entry_height + CARRY_CLEARANCE, self._bottom(body))
             xy, quat = self._drop_point(arm, step.target)
-        yield from self._line(arm, self._carry_goal(arm, body, xy, bottom, quat), quat, 1.0, speed=CARRY_SPEED)
+        goal = self._carry_goal(arm, body, xy, bottom, quat)
+        if goal[2] > self.layer.pos[arm][2]:   # rise first, then travel level: nothing is swept through a rim
+            up = self.layer.pos[arm].copy()
+            up[2] = goal[2]
+            yield from self._line(arm, up, self.layer.quat[arm], 1.0, speed=0.006)
+        yield from self._line(arm, goal, quat, 1.0, speed=CARRY_SPEED)
         yield from self._settle_over(arm, body, xy, bottom, quat)
 
     def _settle_over(self, arm: str, body: str, xy: np.ndarray, bottom: float, quat: np.ndarray,
@@ -234,11 +240,23 @@ class ScriptedOperator:
         r = self.env.pred.region(step.target)
         xy, _ = self._drop_point(arm, step.target)
         goal = self._carry_goal(arm, body, xy, r.floor + RELEASE_DROP)
-        yield from self._line(arm, goal, self.layer.quat[arm], 1.0, speed=0.005)
-        yield from self._line(arm, goal, self.layer.quat[arm], (1.0, 1 / 3), min_steps=8)
-        self.trigger[arm] = 0.0
-        yield from self._line(arm, goal, self.layer.quat[arm], (1 / 3, 0.0), min_steps=4)
-        yield from self._line(arm, goal + np.array([0, 0, 0.1]), self.layer.quat[arm], 0.0)
+        quat = self.layer.quat[arm].copy()
+        yield from self._line(arm, goal, quat, 1.0, speed=0.005)
+        if step.target in MOVABLE_CONTAINERS:
+            # straightening the fingers inside a container that slides would shove it: thumb back first,
+            # slide the curled fingers off the object's far side, rise, and only then open the hand
+            yield from self._line(arm, goal, quat, (1.0, 2 / 3), min_steps=8)
+            self.trigger[arm] = 2 / 3
+            back = goal - 0.025 * quat_to_mat(quat)[:, 2] + np.array([0, 0, 0.005])
+            yield from self._line(arm, back, quat, 2 / 3, min_steps=6)
+            yield from self._line(arm, back + np.array([0, 0, 0.1]), quat, 2 / 3)
+            self.trigger[arm] = 0.0
+            yield from self._line(arm, self.layer.pos[arm], quat, (2 / 3, 0.0), min_steps=6)
+        else:
+            yield from self._line(arm, goal, quat, (1.0, 1 / 3), min_steps=8)
+            self.trigger[arm] = 0.0
+            yield from self._line(arm, goal, quat, (1 / 3, 0.0), min_steps=4)
+            yield from self._line(arm, goal + np.array([0, 0, 0.1]), quat, 0.0)
         yield from self._home(arm)
         yield from self._wait(arm, 5)
 
