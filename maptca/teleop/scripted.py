@@ -36,6 +36,9 @@ PRE_SYNERGY = np.array([0.0, 1 / 3, 2 / 3, 1.0])
 POUR_ROLL = np.deg2rad(70)
 # per-arm drop point in shared containers: (dx, dy toward the arm's own side) from the centre, m
 MOVABLE_CONTAINERS = ("drawer", "tray")
+# hand heading (rad, left arm; mirrored for the right) at the drop, where the radial one would put the fingers
+# into the cabinet above the open drawer
+DROP_HEADING = {"drawer": -1.0}
 DROP_OFFSETS = {"bowl": (0.0, 0.025), "drawer": (-0.04, 0.06), "tray": (-0.01, 0.055)}
 
 
@@ -200,6 +203,8 @@ class ScriptedOperator:
         xy = r.centre[:2].copy()
         if target in DROP_OFFSETS:
             xy += np.array([DROP_OFFSETS[target][0], side * DROP_OFFSETS[target][1]])
+        if target in DROP_HEADING:   # fingers across the container, not into what stands behind it
+            return xy, palm_down_quat(side * DROP_HEADING[target])
         base = self.env.data.xpos[self.env.h.body_id[f"{arm}_base"]]
         return xy, palm_down_quat(float(np.arctan2(xy[1] - base[1], xy[0] - base[0])))
 
