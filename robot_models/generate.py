@@ -37,6 +37,7 @@ FINGER_LEN = [0.0164, 0.054, 0.0384, 0.0267]               # j0->j1, j1->j2, j2-
 FINGER_RANGE = [(-0.47, 0.47), (-0.196, 1.61), (-0.174, 1.709), (-0.227, 1.618)]
 THUMB_BASE = (-0.018, 0.019, -0.046)
 THUMB_RANGE = [(0.263, 1.396), (-0.105, 1.163), (-0.189, 1.644), (-0.162, 1.719)]
+THUMB_KP, THUMB_FORCE = 10, 1.5   # tunables, like the finger numbers (see robot_models/README.md)
 FINGER_RADIUS = 0.0115
 TIP_RADIUS = 0.012
 HAND_MASS = 0.97
@@ -197,7 +198,7 @@ def _actuators() -> str:
                 lines.append(f'    <position name="{side}_{f}_j{j}" joint="{side}_{f}_j{j}" class="allegro" ctrlrange="{lo} {hi}"/>')
         for j in range(4):
             lo, hi = THUMB_RANGE[j]
-            lines.append(f'    <position name="{side}_th_j{j}" joint="{side}_th_j{j}" class="allegro" ctrlrange="{lo} {hi}"/>')
+            lines.append(f'    <position name="{side}_th_j{j}" joint="{side}_th_j{j}" class="allegro_thumb" ctrlrange="{lo} {hi}"/>')
     return "\n".join(lines)
 
 
@@ -231,6 +232,8 @@ def robot_xml() -> str:
       <default class="allegro">
         <joint damping="0.1" armature="0.002"/>
         <position kp="3" forcerange="-0.7 0.7"/>
+        <!-- the thumb is the wall the three fingers pull an object against: stiffer than a finger -->
+        <default class="allegro_thumb"><position kp="{THUMB_KP}" forcerange="-{THUMB_FORCE} {THUMB_FORCE}"/></default>
       </default>
       <default class="left_col"><geom contype="{lt}" conaffinity="{la}"/></default>
       <default class="right_col"><geom contype="{rt}" conaffinity="{ra}"/></default>
@@ -339,7 +342,7 @@ OBJECT_START = {"lh1": ((0.22, 0.25), (0.22, -0.25)), "lh2": ((0.22, 0.30), (0.2
 # Fixture layout. The UR3 reaches table level palm-down in a band 0.33-0.55 m from its base (see
 # robot_models/README.md), so every pick and place location lies in that band of the arm that uses it.
 BOWL = dict(pos=(0.25, 0.0), radius=0.085, wall=0.045)
-CABINET = dict(pos=(0.45, 0.0), half=(0.1, 0.16), height=0.16, drawer_depth=0.17, drawer_wall=0.06, travel=0.16)
+CABINET = dict(pos=(0.45, 0.0), half=(0.1, 0.16), height=0.16, drawer_depth=0.17, drawer_wall=0.06, travel=0.22)
 KETTLE = dict(pos=(0.24, -0.22), radius=0.05, half_h=0.055)
 CUP = dict(pos=(0.22, 0.2), radius=0.032, half_h=0.042)
 PERSON = dict(pos=(0.34, 0.34), radius=0.07)
@@ -373,7 +376,7 @@ def _lh2() -> str:
       <geom name="cabinet_right" class="fixture" type="box" size="{hx} {t} {h / 2}" pos="0 {-hy + t} {h / 2}" material="wood"/>
       <geom name="cabinet_back" class="fixture" type="box" size="{t} {hy} {h / 2}" pos="{hx - t} 0 {h / 2}" material="wood"/>
       <body name="drawer" pos="{-hx + dd / 2 + t} 0 0.006">
-        <joint name="drawer_slide" type="slide" axis="-1 0 0" range="0 {c['travel']}" damping="5" frictionloss="0.3"/>
+        <joint name="drawer_slide" type="slide" axis="-1 0 0" range="0 {c['travel']}" damping="5" frictionloss="2"/>
         <geom name="drawer_floor" class="fixture" type="box" size="{dd / 2} {dhy:.4f} 0.004" pos="0 0 0.004" mass="0.4" material="wood"/>
         <geom name="drawer_front" class="fixture" type="box" size="{t} {hy - 0.004:.4f} {h / 2 - 0.012:.4f}" pos="{-dd / 2 - t} 0 {h / 2 - 0.012:.4f}" mass="0.2" material="wood"/>
         <geom name="drawer_back" class="fixture" type="box" size="0.004 {dhy:.4f} {dw / 2}" pos="{dd / 2 - 0.004} 0 {dw / 2}" mass="0.05" material="wood"/>

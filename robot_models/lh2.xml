@@ -8,7 +8,7 @@
       <geom name="cabinet_right" class="fixture" type="box" size="0.1 0.008 0.08" pos="0 -0.152 0.08" material="wood"/>
       <geom name="cabinet_back" class="fixture" type="box" size="0.008 0.16 0.08" pos="0.092 0 0.08" material="wood"/>
       <body name="drawer" pos="-0.006999999999999999 0 0.006">
-        <joint name="drawer_slide" type="slide" axis="-1 0 0" range="0 0.16" damping="5" frictionloss="0.3"/>
+        <joint name="drawer_slide" type="slide" axis="-1 0 0" range="0 0.22" damping="5" frictionloss="2"/>
         <geom name="drawer_floor" class="fixture" type="box" size="0.085 0.1480 0.004" pos="0 0 0.004" mass="0.4" material="wood"/>
         <geom name="drawer_front" class="fixture" type="box" size="0.008 0.1560 0.0680" pos="-0.093 0 0.0680" mass="0.2" material="wood"/>
         <geom name="drawer_back" class="fixture" type="box" size="0.004 0.1480 0.03" pos="0.081 0 0.03" mass="0.05" material="wood"/>

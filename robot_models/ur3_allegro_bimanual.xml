@@ -19,6 +19,8 @@
       <default class="allegro">
         <joint damping="0.1" armature="0.002"/>
         <position kp="3" forcerange="-0.7 0.7"/>
+        <!-- the thumb is the wall the three fingers pull an object against: stiffer than a finger -->
+        <default class="allegro_thumb"><position kp="10" forcerange="-1.5 1.5"/></default>
       </default>
       <default class="left_col"><geom contype="4" conaffinity="11"/></default>
       <default class="right_col"><geom contype="8" conaffinity="7"/></default>
@@ -328,10 +330,10 @@
     <position name="left_rf_j1" joint="left_rf_j1" class="allegro" ctrlrange="-0.196 1.61"/>
     <position name="left_rf_j2" joint="left_rf_j2" class="allegro" ctrlrange="-0.174 1.709"/>
     <position name="left_rf_j3" joint="left_rf_j3" class="allegro" ctrlrange="-0.227 1.618"/>
-    <position name="left_th_j0" joint="left_th_j0" class="allegro" ctrlrange="0.263 1.396"/>
-    <position name="left_th_j1" joint="left_th_j1" class="allegro" ctrlrange="-0.105 1.163"/>
-    <position name="left_th_j2" joint="left_th_j2" class="allegro" ctrlrange="-0.189 1.644"/>
-    <position name="left_th_j3" joint="left_th_j3" class="allegro" ctrlrange="-0.162 1.719"/>
+    <position name="left_th_j0" joint="left_th_j0" class="allegro_thumb" ctrlrange="0.263 1.396"/>
+    <position name="left_th_j1" joint="left_th_j1" class="allegro_thumb" ctrlrange="-0.105 1.163"/>
+    <position name="left_th_j2" joint="left_th_j2" class="allegro_thumb" ctrlrange="-0.189 1.644"/>
+    <position name="left_th_j3" joint="left_th_j3" class="allegro_thumb" ctrlrange="-0.162 1.719"/>
     <position name="right_shoulder_pan" joint="right_shoulder_pan" class="ur3_large" ctrlrange="-6.28319 6.28319"/>
     <position name="right_shoulder_lift" joint="right_shoulder_lift" class="ur3_large" ctrlrange="-6.28319 6.28319"/>
     <position name="right_elbow" joint="right_elbow" class="ur3_medium" ctrlrange="-3.14159 3.14159"/>
@@ -350,9 +352,9 @@
     <position name="right_rf_j1" joint="right_rf_j1" class="allegro" ctrlrange="-0.196 1.61"/>
     <position name="right_rf_j2" joint="right_rf_j2" class="allegro" ctrlrange="-0.174 1.709"/>
     <position name="right_rf_j3" joint="right_rf_j3" class="allegro" ctrlrange="-0.227 1.618"/>
-    <position name="right_th_j0" joint="right_th_j0" class="allegro" ctrlrange="0.263 1.396"/>
-    <position name="right_th_j1" joint="right_th_j1" class="allegro" ctrlrange="-0.105 1.163"/>
-    <position name="right_th_j2" joint="right_th_j2" class="allegro" ctrlrange="-0.189 1.644"/>
-    <position name="right_th_j3" joint="right_th_j3" class="allegro" ctrlrange="-0.162 1.719"/>
+    <position name="right_th_j0" joint="right_th_j0" class="allegro_thumb" ctrlrange="0.263 1.396"/>
+    <position name="right_th_j1" joint="right_th_j1" class="allegro_thumb" ctrlrange="-0.105 1.163"/>
+    <position name="right_th_j2" joint="right_th_j2" class="allegro_thumb" ctrlrange="-0.189 1.644"/>
+    <position name="right_th_j3" joint="right_th_j3" class="allegro_thumb" ctrlrange="-0.162 1.719"/>
   </actuator>
 </mujoco>

@@ -27,7 +27,7 @@ from maptca.sim.scene import compile_scene
 from maptca.sim.task_space import CMD_DIM, TaskSpaceLayer
 from maptca.sim.tasks import TASKS, check_task
 
-DRAWER_START = 0.14   # LH#2 starts with the drawer open (m of travel)
+DRAWER_START = 0.20   # LH#2 starts with the drawer open (m of travel; full-extension slides)
 
 
 @dataclass(frozen=True)

@@ -39,7 +39,7 @@ MOVABLE_CONTAINERS = ("drawer", "tray")
 # hand heading (rad, left arm; mirrored for the right) at the drop, where the radial one would put the fingers
 # into the cabinet above the open drawer
 DROP_HEADING = {"drawer": -1.0}
-DROP_OFFSETS = {"bowl": (0.0, 0.025), "drawer": (-0.04, 0.06), "tray": (-0.01, 0.055)}
+DROP_OFFSETS = {"bowl": (0.0, 0.025), "drawer": (0.0, 0.06), "tray": (-0.01, 0.055)}
 
 
 @dataclass
@@ -309,7 +309,8 @@ class ScriptedOperator:
         handle = env.data.site_xpos[env.h.site_id["drawer_handle"]].copy()
         quat = palm_down_quat(0.0)
         # knuckles of the fist face +x; start behind the handle at its height
-        start = handle + np.array([-0.10, 0.0, 0.03])
+        # behind the handle, a little toward the left half of the front: keeps the start in the arm's reach
+        start = handle + np.array([-0.10, 0.04, 0.03])
         yield from self._line(arm, start + np.array([0, 0, 0.06]), quat, (0.0, 1.0))
         yield from self._line(arm, start, quat, 1.0, speed=0.006)
         for _ in range(60):
