@@ -4,7 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from maptca.sim.env import BimanualEnv, EnvConfig, Randomization
+from maptca.sim.env import DRAWER_START, BimanualEnv, EnvConfig, Randomization
 from maptca.teleop.scripted import run_pa
 
 STILL = Randomization(enabled=False)
@@ -94,7 +94,7 @@ def test_release_is_true_only_for_an_object_at_rest_inside_the_target():
 
 def test_pull_and_push_of_the_drawer_follow_its_opening():
     env = _env("lh2")
-    assert env.pred.drawer_opening() == pytest.approx(0.14, abs=1e-3)
+    assert env.pred.drawer_opening() == pytest.approx(DRAWER_START, abs=1e-3)
     assert env.pred.pull("left", "drawer") and not env.pred.push("right", "drawer")
     env.data.qpos[env.h.drawer_qpos] = 0.0
     mujoco.mj_forward(env.model, env.data)
