@@ -34,8 +34,12 @@ SPEED = 0.012            # m per control step in free motion (0.3 m/s)
 CARRY_SPEED = 0.008      # m per control step with an object in the hand (0.2 m/s)
 PRE_SYNERGY = np.array([0.0, 1 / 3, 2 / 3, 1.0])
 POUR_ROLL = np.deg2rad(70)
+POUR_TIP_ABOVE = 0.06   # m: the spout tip is servoed this far above the cup's mouth
 # per-arm drop point in shared containers: (dx, dy toward the arm's own side) from the centre, m
 MOVABLE_CONTAINERS = ("drawer", "tray")
+# bodies grasped by a handle bar (site "{body}_handle"): bar half extents, and the depth of the surface below
+# the bar that the thumb must clear (None: the table)
+HANDLES = {"kettle": ((0.011, 0.045, 0.011), 0.055), "cup": ((0.009, 0.02, 0.009), None)}
 # hand heading (rad, left arm; mirrored for the right) at the drop, where the radial one would put the fingers
 # into the cabinet above the open drawer
 DROP_HEADING = {"drawer": -1.0}
@@ -90,7 +94,7 @@ class ScriptedOperator:
         if body in self.slot_objects:
             return get_object(self.slot_objects[body])
         if body == "cup":
-            return _geom_spec(self.env.model, "cup_geom", "cup")
+            return _geom_spec(self.env.model, "cup_geom", "cup")   # its body, for heights; grasped by the handle
         raise ValueError(f"no grasp preset for {body!r}")
 
     # --- the device: one control step --------------------------------------------------------------------
@@ -151,14 +155,15 @@ class ScriptedOperator:
         env = self.env
         bid = env.h.body_id[body]
         base = env.data.xpos[env.h.body_id[f"{arm}_base"]]
-        if body == "kettle":
-            # the kettle is taken by its top handle: a bar along the kettle's y axis
-            site = env.data.site_xpos[env.h.site_id["kettle_handle"]].copy()
-            handle = ObjectSpec("kettle_handle", "fixture", "box", (0.011, 0.045, 0.011), 0.02, (0, 0, 0, 1))
-            top = site[2] - 0.055 + 0.0
-            return plan_grasp(handle, site, yaw_of(env.data.xquat[bid]), base, arm, top)
-        return plan_grasp(self._spec(body), env.data.xpos[bid].copy(), yaw_of(env.data.xquat[bid]), base, arm,
-                          env.h.table_z)
+        yaw = yaw_of(env.data.xquat[bid])
+        if body in HANDLES:
+            # taken by its handle: a bar along the body's y axis, planned like a thin box
+            half, below = HANDLES[body]
+            site = env.data.site_xpos[env.h.site_id[f"{body}_handle"]].copy()
+            bar = ObjectSpec(f"{body}_handle", "fixture", "box", half, 0.02, (0, 0, 0, 1))
+            surface = env.h.table_z if below is None else site[2] - below
+            return plan_grasp(bar, site, yaw, base, arm, surface)
+        return plan_grasp(self._spec(body), env.data.xpos[bid].copy(), yaw, base, arm, env.h.table_z)
 
     def _skill_grasp(self, step: PAStep) -> Iterator[Target]:
         arm = step.arm
@@ -281,17 +286,19 @@ class ScriptedOperator:
         self.pour_yaw[arm] = yaw
         # roll about the hand axis; the sign that turns the spout (+y of the kettle) downward
         sign = -1.0 if arm == "right" else 1.0
-        n = 40
+        n = 60
         for i in range(1, n + 1):
-            roll = sign * POUR_ROLL * min(1.0, i / (0.7 * n))
+            roll = sign * POUR_ROLL * min(1.0, i / 30)
             q = palm_down_quat(yaw, roll)
             tip, mouth = env.data.site_xpos[tip_id], env.data.site_xpos[mouth_id]
+            if i > 10 and env.pred.pouring():
+                break   # pouring: stop correcting, keep the pose
             err = np.zeros(3)
             err[:2] = mouth[:2] - tip[:2]
-            err[2] = (mouth[2] + 0.05) - tip[2]
-            pos = self.layer.pos[arm] + np.clip(0.35 * err, -0.01, 0.01)
+            err[2] = (mouth[2] + POUR_TIP_ABOVE) - tip[2]
+            pos = self.layer.pos[arm] + np.clip(0.3 * err, -0.006, 0.006)
             yield pos, q, 1.0
-        yield from self._wait(arm, 5)
+        yield from self._wait(arm, 6)
 
     def _skill_push(self, step: PAStep) -> Iterator[Target]:
         arm, body = step.arm, step.body
