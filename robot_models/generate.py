@@ -394,7 +394,8 @@ def _lh2() -> str:
 def _lh3() -> str:
     k, cu, p = KETTLE, CUP, PERSON
     r, hh = k["radius"], k["half_h"]
-    # The cup has a stick handle toward +y (the left arm holds it there, leaving the mouth free for the pour).
+    # The cup has a flat stick handle toward +y (the left arm holds it there, leaving the mouth free for the
+    # pour; flat so that the grip resists the cup's weight turning it about the handle).
     # The kettle's handle spans the top along y, the spout points +y (toward the cup side): rolling the hand about
     # its own axis (wrist 3) tilts the spout down.
     return f"""    <body name="kettle" pos="{k['pos'][0]} {k['pos'][1]} {TABLE_TOP + hh + 0.001}">
@@ -409,8 +410,8 @@ def _lh3() -> str:
     </body>
     <body name="cup" pos="{cu['pos'][0]} {cu['pos'][1]} {TABLE_TOP + cu['half_h'] + 0.001}">
       <freejoint name="cup_free"/>
-      <geom name="cup_geom" class="object" type="cylinder" size="{cu['radius']} {cu['half_h']}" mass="0.08" material="ceramic"/>
-      <geom name="cup_handle" class="object" type="capsule" size="0.009" fromto="0 {cu['radius'] - 0.005} {cu['half_h'] - 0.015} 0 {cu['radius'] + 0.09} {cu['half_h'] - 0.015}" mass="0.01" material="ceramic"/>
+      <geom name="cup_geom" class="object" type="cylinder" size="{cu['radius']} {cu['half_h']}" mass="0.25" material="ceramic"/>
+      <geom name="cup_handle" class="object" type="box" size="0.007 0.047 0.012" pos="0 {cu['radius'] + 0.042} {cu['half_h'] - 0.015}" mass="0.01" material="ceramic"/>
       <site name="cup_mouth" pos="0 0 {cu['half_h']}" size="0.006"/>
       <site name="cup_handle" pos="0 {cu['radius'] + 0.07} {cu['half_h'] - 0.015}" size="0.006"/>
     </body>

@@ -14,8 +14,8 @@
     </body>
     <body name="cup" pos="0.22 0.2 0.743">
       <freejoint name="cup_free"/>
-      <geom name="cup_geom" class="object" type="cylinder" size="0.032 0.042" mass="0.08" material="ceramic"/>
-      <geom name="cup_handle" class="object" type="capsule" size="0.009" fromto="0 0.027 0.027000000000000003 0 0.122 0.027000000000000003" mass="0.01" material="ceramic"/>
+      <geom name="cup_geom" class="object" type="cylinder" size="0.032 0.042" mass="0.25" material="ceramic"/>
+      <geom name="cup_handle" class="object" type="box" size="0.007 0.047 0.012" pos="0 0.07400000000000001 0.027000000000000003" mass="0.01" material="ceramic"/>
       <site name="cup_mouth" pos="0 0 0.042" size="0.006"/>
       <site name="cup_handle" pos="0 0.10200000000000001 0.027000000000000003" size="0.006"/>
     </body>
