@@ -22,6 +22,7 @@ from maptca.sim.env import BimanualEnv
 from maptca.sim.geometry import mat_to_quat, palm_down_quat, quat_to_mat, slerp, yaw_of
 from maptca.sim.objects import ObjectSpec, get_object
 from maptca.sim.plans import PAStep, reference_plan
+from maptca.sim.predicates import REST_SPEED
 from maptca.sim.robot import ARMS, HAND_CLOSED, HAND_OPEN, HOME_ARM, check_arm
 from maptca.sim.targets import POUR_HEIGHT, POUR_SPOT
 from maptca.sim.task_space import CMD_PER_ARM, MAX_DPOS
@@ -269,6 +270,10 @@ class ScriptedOperator:
             yield from self._line(arm, goal + np.array([0, 0, 0.1]), quat, 0.0)
         yield from self._home(arm)
         yield from self._wait(arm, 5)
+        for _ in range(30):   # watch the object come to rest (a fruit may roll in a tray for a while)
+            if self.env.pred.speed(body) < 0.5 * REST_SPEED:
+                break
+            yield from self._wait(arm, 1)
 
     def _skill_hold(self, step: PAStep) -> Iterator[Target]:
         arm = step.arm
