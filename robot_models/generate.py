@@ -337,7 +337,7 @@ def _ring(name: str, center, radius: float, wall_h: float, n: int, thick: float,
 
 TASK_DEFAULT_OBJECTS = {"lh1": ("apple", "orange"), "lh2": ("box", "soap"), "lh3": (), "lh4": ("peach", "pear")}
 OBJECT_START = {"lh1": ((0.22, 0.25), (0.22, -0.25)), "lh2": ((0.22, 0.30), (0.22, -0.30)),
-                "lh4": ((0.20, 0.30), (0.20, -0.30))}
+                "lh4": ((0.24, 0.30), (0.24, -0.30))}
 
 # Fixture layout. The UR3 reaches table level palm-down in a band 0.33-0.55 m from its base (see
 # robot_models/README.md), so every pick and place location lies in that band of the arm that uses it.

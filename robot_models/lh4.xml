@@ -13,11 +13,11 @@
     <body name="serve_zone" pos="0.35 0.0 0.7004999999999999">
       <geom name="serve_zone" class="zone" size="0.06 0.0005" rgba="0.9 0.8 0.2 0.5"/>
     </body>
-    <body name="obj_a" pos="0.2 0.3 0.7340">
+    <body name="obj_a" pos="0.24 0.3 0.7340">
       <freejoint name="obj_a_free"/>
       <geom name="obj_a_geom" class="object" type="sphere" size="0.033" mass="0.15" rgba="1 0.7 0.5 1"/>
     </body>
-    <body name="obj_b" pos="0.2 -0.3 0.7340">
+    <body name="obj_b" pos="0.24 -0.3 0.7340">
       <freejoint name="obj_b_free"/>
       <geom name="obj_b_geom" class="object" type="ellipsoid" size="0.034 0.045 0.033" mass="0.17" rgba="0.75 0.8 0.25 1"/>
     </body>
