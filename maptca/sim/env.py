@@ -4,8 +4,9 @@ Observation (the paper's VA): ``state`` = the 44 joint positions then the 44 joi
 ``environment_state`` = the 6-DoF pose (position, quaternion w-x-y-z) of every task object (7 * n,).
 Action: the 44 joint position targets (``action_mode="joint"``), or the 14-number task-space command of
 `maptca.sim.task_space` (``action_mode="task"``).
-``info``: ``pa_success`` (each reference-plan PA's predicate now), ``pa_done`` (latched once true in plan
-order, i.e. after the arm's earlier steps and the steps it waits for),
+``info``: ``pa_done`` (each reference-plan PA, latched once its predicate is true in plan order, i.e. after
+the arm's earlier steps and the steps it waits for), ``pa_success`` (the predicates evaluated this step: those
+of the steps that are ready and not yet done),
 ``reward_terms`` (named terms of the reward function, if any).
 """
 
@@ -92,6 +93,11 @@ class BimanualEnv(gym.Env):
         self.pred = Predicates(self.model, self.data, self.h)
         self.layer = TaskSpaceLayer(self.model)
         self.plan: tuple[PAStep, ...] = reference_plan(config.task)
+        self._waits_for: dict[str, tuple[str, ...]] = {}   # step key -> keys that must be done first
+        last: dict[str, str] = {}
+        for s in self.plan:
+            self._waits_for[s.key] = s.after + ((last[s.arm],) if s.arm in last else ())
+            last[s.arm] = s.key
         self.reward_fn = reward_fn
         self.substeps = max(1, int(round(config.control_dt / self.model.opt.timestep)))
         self._nominal_friction = self.model.geom_friction.copy()
@@ -194,14 +200,15 @@ class BimanualEnv(gym.Env):
         info = {"reward_terms": terms, "delay_substeps": self.delay}
         if self.config.track_pa:
             self.pred.refresh()
-            now = {s.key: self.pred.check(s.pa, s.arm, s.body, s.target) for s in self.plan}
-            # a step latches as done only in plan order: after its arm's earlier steps and its `after` steps
-            prev: dict[str, str] = {}
+            # a step latches as done only in plan order (after its arm's previous step and its `after` steps), so
+            # only the steps that are ready and not yet done are evaluated: the frontier of the plan
+            now: dict[str, bool] = {}
             for s in self.plan:
-                ready = all(self.pa_done[k] for k in s.after) and (s.arm not in prev or self.pa_done[prev[s.arm]])
-                if ready and now[s.key]:
+                if self.pa_done[s.key] or not all(self.pa_done[k] for k in self._waits_for[s.key]):
+                    continue
+                now[s.key] = self.pred.check(s.pa, s.arm, s.body, s.target)
+                if now[s.key]:
                     self.pa_done[s.key] = True
-                prev[s.arm] = s.key
             info["pa_success"] = now
             info["pa_done"] = dict(self.pa_done)
         return info

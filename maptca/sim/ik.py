@@ -2,7 +2,8 @@
 
 The UR3 has a closed-form IK (8 branches): `ur_analytic_ik` solves it in C++ (about 25 us) from the same
 standard DH parameters the MJCF is written from. Of the branches we take the one nearest the current joints
-(after unwrapping each joint by 2 pi into its limits), so Cartesian motions stay on one branch and never flip
+(the library's own nearest-branch search, falling back to all 8 when that one breaks a limit after unwrapping
+each joint by 2 pi), so Cartesian motions stay on one branch and never flip
 the wrist. A test checks that the analytic forward kinematics and MuJoCo's agree.
 """
 
@@ -50,6 +51,9 @@ class ArmIK:
         Rs = self.data.site_xmat[self.site_id].reshape(3, 3)
         self.site_in_flange_R = Rh.T @ Rs
         self.site_in_flange_p = Rh.T @ (self.data.site_xpos[self.site_id] - self.data.xpos[hand])
+        self._T = np.eye(4)            # flange target in the base frame, reused between calls
+        self._quat_key: tuple | None = None
+        self._site_offset = np.zeros(3)
 
     def forward(self, q_arm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Site position (3,) and rotation matrix (3, 3) in the world for arm joints q_arm (6,)."""
@@ -59,22 +63,31 @@ class ArmIK:
 
     def solve(self, q_arm: np.ndarray, pos: np.ndarray, quat: np.ndarray) -> np.ndarray | None:
         """Joint solution (6,) nearest q_arm that puts the site at (pos, quat), or None when unreachable."""
-        R_site = quat_to_mat(quat)
-        R_fl = R_site @ self.site_in_flange_R.T
-        p_fl = np.asarray(pos, dtype=float) - R_fl @ self.site_in_flange_p
-        T = np.eye(4)
-        T[:3, :3] = self.base_R.T @ R_fl
-        T[:3, 3] = self.base_R.T @ (p_fl - self.base_p)
+        T = self._T
+        quat_key = tuple(quat)
+        if quat_key != self._quat_key:   # Cartesian moves mostly keep the orientation: reuse its rotation part
+            R_fl = quat_to_mat(quat) @ self.site_in_flange_R.T
+            T[:3, :3] = self.base_R.T @ R_fl
+            self._site_offset = R_fl @ self.site_in_flange_p + self.base_p
+            self._quat_key = quat_key
+        T[:3, 3] = self.base_R.T @ (np.asarray(pos, dtype=float) - self._site_offset)
+        # fast path: the library's own nearest branch (8 us), accepted when it unwraps into the joint limits
+        closest = ur_analytic_ik.ur3.inverse_kinematics_closest(T, *q_arm)
+        if not closest:
+            return None
+        q = self._unwrap(np.asarray(closest[0], dtype=float)[None, :], q_arm)
+        if len(q):
+            return q[0]
         sols = np.asarray(ur_analytic_ik.ur3.inverse_kinematics(T), dtype=float).reshape(-1, 6)   # (<=8, 6)
-        sols = sols[np.all(np.isfinite(sols), axis=1)]
-        if len(sols) == 0:
+        q = self._unwrap(sols[np.all(np.isfinite(sols), axis=1)], q_arm)
+        if len(q) == 0:
             return None
-        # unwrap each joint to the 2-pi copy nearest the current value, then fold back into the limits
-        q = sols + TWO_PI * np.round((q_arm - sols) / TWO_PI)
-        q = np.where(q < self.lo, q + TWO_PI, np.where(q > self.hi, q - TWO_PI, q))
-        ok = np.all((q >= self.lo) & (q <= self.hi), axis=1)
-        if not ok.any():
-            return None
-        q = q[ok]
         cost = ((q - q_arm) ** 2 * _BRANCH_WEIGHTS).sum(axis=1)
         return q[int(np.argmin(cost))]
+
+    def _unwrap(self, sols: np.ndarray, q_arm: np.ndarray) -> np.ndarray:
+        """Each solution (K, 6) moved joint-wise to the 2-pi copy nearest q_arm and folded into the limits;
+        those that still break a limit are dropped."""
+        q = sols + TWO_PI * np.round((q_arm - sols) / TWO_PI)
+        q = np.where(q < self.lo, q + TWO_PI, np.where(q > self.hi, q - TWO_PI, q))
+        return q[np.all((q >= self.lo) & (q <= self.hi), axis=1)]

@@ -30,6 +30,7 @@ class TaskSpaceLayer:
         self.closure = {arm: 0.0 for arm in ARMS}
         # hand synergy per arm: closure keyframes (K,) and hand postures (K, 16), linearly interpolated
         self.synergy: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._synergy_changed = {arm: True for arm in ARMS}   # hand targets are recomputed only when needed
         for arm in ARMS:
             self.reset_synergy(arm)
         self.joints = np.zeros(2 * 22)
@@ -47,6 +48,7 @@ class TaskSpaceLayer:
     def reset_synergy(self, arm: str) -> None:
         """The default closure map: open hand at 0, full power grasp (a fist when empty) at 1."""
         self.synergy[arm] = (np.array([0.0, 1.0]), np.stack([HAND_OPEN, HAND_CLOSED]))
+        self._synergy_changed[arm] = True
 
     def set_synergy(self, arm: str, closures: np.ndarray, postures: np.ndarray) -> None:
         """Replaces one hand's closure -> posture map (a grasp-type preset, as on a teleoperation trigger)."""
@@ -56,6 +58,7 @@ class TaskSpaceLayer:
             raise ValueError(f"synergy needs increasing closures (K,) and postures (K, 16); got "
                              f"{closures.shape} and {postures.shape}")
         self.synergy[arm] = (closures, postures)
+        self._synergy_changed[arm] = True
 
     def hand_targets(self, arm: str, closure: float) -> np.ndarray:
         c, P = self.synergy[arm]
@@ -95,6 +98,9 @@ class TaskSpaceLayer:
                 quat = self._tmp.copy()
             if n > 0 or a > 1e-9:
                 self.set_pose(arm, self.pos[arm] + dpos, quat)
-            self.closure[arm] = float(np.clip(c[6], 0.0, 1.0))
-            self.joints[hand_slice(arm)] = self.hand_targets(arm, self.closure[arm])
+            closure = float(np.clip(c[6], 0.0, 1.0))
+            if closure != self.closure[arm] or self._synergy_changed[arm]:
+                self.closure[arm] = closure
+                self.joints[hand_slice(arm)] = self.hand_targets(arm, closure)
+                self._synergy_changed[arm] = False
         return self.joints.copy()
