@@ -41,9 +41,6 @@ MOVABLE_CONTAINERS = ("drawer", "tray")
 # bodies grasped by a handle bar (site "{body}_handle"): bar half extents, and the depth of the surface below
 # the bar that the thumb must clear (None: the table)
 HANDLES = {"kettle": ((0.011, 0.045, 0.011), 0.055), "cup": ((0.007, 0.02, 0.012), None)}
-# hand heading (rad, left arm; mirrored for the right) at the drop, where the radial one would put the fingers
-# into the cabinet above the open drawer
-DROP_HEADING = {"drawer": -1.0}
 DROP_OFFSETS = {"bowl": (0.0, 0.025), "drawer": (0.0, 0.06), "tray": (-0.01, 0.055)}
 
 
@@ -209,8 +206,6 @@ class ScriptedOperator:
         xy = r.centre[:2].copy()
         if target in DROP_OFFSETS:
             xy += np.array([DROP_OFFSETS[target][0], side * DROP_OFFSETS[target][1]])
-        if target in DROP_HEADING:   # fingers across the container, not into what stands behind it
-            return xy, palm_down_quat(side * DROP_HEADING[target])
         base = self.env.data.xpos[self.env.h.body_id[f"{arm}_base"]]
         return xy, palm_down_quat(float(np.arctan2(xy[1] - base[1], xy[0] - base[0])))
 
