@@ -246,11 +246,19 @@ class ScriptedOperator:
         r = self.env.pred.region(step.target)
         xy, _ = self._drop_point(arm, step.target)
         goal = self._carry_goal(arm, body, xy, r.floor + RELEASE_DROP)
-        quat = self.layer.quat[arm].copy()
-        yield from self._line(arm, goal, quat, 1.0, speed=0.005)
-        if step.target in MOVABLE_CONTAINERS:
-            # straightening the fingers inside a container that slides would shove it: thumb back first,
-            # slide the curled fingers off the object's far side, rise, and only then open the hand
+        yield from self._line(arm, goal, self.layer.quat[arm], 1.0, speed=0.005)
+        yield from self._let_go(arm, gentle=step.target in MOVABLE_CONTAINERS)
+        yield from self._home(arm)
+        yield from self._watch_rest(arm, body)
+
+    def _let_go(self, arm: str, gentle: bool) -> Iterator[Target]:
+        """Opens the hand where it is and rises 10 cm.
+
+        Gentle: straightening the fingers would shove what they wrap (a drawer that slides, a cup's handle), so
+        the thumb goes back first, the curled fingers slide off the object's far side, the hand rises, and only
+        then does it open."""
+        goal, quat = self.layer.pos[arm].copy(), self.layer.quat[arm].copy()
+        if gentle:
             yield from self._line(arm, goal, quat, (1.0, 2 / 3), min_steps=8)
             self.trigger[arm] = 2 / 3
             back = goal - 0.025 * quat_to_mat(quat)[:, 2] + np.array([0, 0, 0.005])
@@ -263,9 +271,11 @@ class ScriptedOperator:
             self.trigger[arm] = 0.0
             yield from self._line(arm, goal, quat, (1 / 3, 0.0), min_steps=4)
             yield from self._line(arm, goal + np.array([0, 0, 0.1]), quat, 0.0)
-        yield from self._home(arm)
+
+    def _watch_rest(self, arm: str, body: str) -> Iterator[Target]:
+        """Waits (up to 35 steps) for a let-go object to come to rest: a fruit may roll in a tray a while."""
         yield from self._wait(arm, 5)
-        for _ in range(30):   # watch the object come to rest (a fruit may roll in a tray for a while)
+        for _ in range(30):
             if self.env.pred.speed(body) < 0.5 * REST_SPEED:
                 break
             yield from self._wait(arm, 1)
@@ -351,9 +361,9 @@ class ScriptedOperator:
         yield from self._line(arm, down, self.layer.quat[arm], 1.0, speed=0.005)
         goal = self._carry_goal(arm, body, zone[:2], self.env.h.table_z + 0.002)
         yield from self._line(arm, goal, self.layer.quat[arm], 1.0, speed=0.006)
-        yield from self._line(arm, goal, self.layer.quat[arm], (1.0, 0.0), min_steps=8)
-        self.trigger[arm] = 0.0
-        yield from self._line(arm, goal + np.array([0, 0, 0.1]), self.layer.quat[arm], 0.0)
+        yield from self._let_go(arm, gentle=True)
+        yield from self._home(arm)
+        yield from self._watch_rest(arm, body)
 
     def _skill_pull(self, step: PAStep) -> Iterator[Target]:
         env = self.env
