@@ -254,8 +254,8 @@ class ScriptedOperator:
     def _let_go(self, arm: str, gentle: bool) -> Iterator[Target]:
         """Opens the hand where it is and rises 10 cm.
 
-        Gentle: straightening the fingers would shove what they wrap (a drawer that slides, a cup's handle), so
-        the thumb goes back first, the curled fingers slide off the object's far side, the hand rises, and only
+        Gentle: straightening the fingers would shove what they wrap (e.g. a drawer that slides), so the thumb
+        goes back first, the curled fingers slide off the object's far side, the hand rises, and only
         then does it open."""
         goal, quat = self.layer.pos[arm].copy(), self.layer.quat[arm].copy()
         if gentle:
@@ -361,7 +361,8 @@ class ScriptedOperator:
         yield from self._line(arm, down, self.layer.quat[arm], 1.0, speed=0.005)
         goal = self._carry_goal(arm, body, zone[:2], self.env.h.table_z + 0.002)
         yield from self._line(arm, goal, self.layer.quat[arm], 1.0, speed=0.006)
-        yield from self._let_go(arm, gentle=True)
+        # the fingers hook around the handle: a gentle let-go would drag the object along, so open in place
+        yield from self._let_go(arm, gentle=False)
         yield from self._home(arm)
         yield from self._watch_rest(arm, body)
 
