@@ -411,9 +411,9 @@ def _lh3() -> str:
     <body name="cup" pos="{cu['pos'][0]} {cu['pos'][1]} {TABLE_TOP + cu['half_h'] + 0.001}">
       <freejoint name="cup_free"/>
       <geom name="cup_geom" class="object" type="cylinder" size="{cu['radius']} {cu['half_h']}" mass="0.25" material="ceramic"/>
-      <geom name="cup_handle" class="object" type="box" size="0.007 0.047 0.012" pos="0 {cu['radius'] + 0.042} {cu['half_h'] - 0.015}" mass="0.01" material="ceramic"/>
+      <geom name="cup_handle" class="object" type="box" size="0.007 0.04 0.016" pos="0 {cu['radius'] + 0.036} {cu['half_h'] - 0.017}" mass="0.01" material="ceramic"/>
       <site name="cup_mouth" pos="0 0 {cu['half_h']}" size="0.006"/>
-      <site name="cup_handle" pos="0 {cu['radius'] + 0.07} {cu['half_h'] - 0.015}" size="0.006"/>
+      <site name="cup_handle" pos="0 {cu['radius'] + 0.055} {cu['half_h'] - 0.017}" size="0.006"/>
     </body>
     <body name="person_zone" pos="{p['pos'][0]} {p['pos'][1]} {TABLE_TOP + 0.0005}">
       <geom name="person_zone" class="zone" size="{p['radius']} 0.0005" rgba="0.2 0.8 0.3 0.5"/>

@@ -15,9 +15,9 @@
     <body name="cup" pos="0.22 0.2 0.743">
       <freejoint name="cup_free"/>
       <geom name="cup_geom" class="object" type="cylinder" size="0.032 0.042" mass="0.25" material="ceramic"/>
-      <geom name="cup_handle" class="object" type="box" size="0.007 0.047 0.012" pos="0 0.07400000000000001 0.027000000000000003" mass="0.01" material="ceramic"/>
+      <geom name="cup_handle" class="object" type="box" size="0.007 0.04 0.016" pos="0 0.068 0.025" mass="0.01" material="ceramic"/>
       <site name="cup_mouth" pos="0 0 0.042" size="0.006"/>
-      <site name="cup_handle" pos="0 0.10200000000000001 0.027000000000000003" size="0.006"/>
+      <site name="cup_handle" pos="0 0.087 0.025" size="0.006"/>
     </body>
     <body name="person_zone" pos="0.34 0.34 0.7004999999999999">
       <geom name="person_zone" class="zone" size="0.07 0.0005" rgba="0.2 0.8 0.3 0.5"/>

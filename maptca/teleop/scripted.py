@@ -40,7 +40,7 @@ POUR_TIP_ABOVE = 0.06   # m: the spout tip is servoed this far above the cup's m
 MOVABLE_CONTAINERS = ("drawer", "tray")
 # bodies grasped by a handle bar (site "{body}_handle"): bar half extents, and the depth of the surface below
 # the bar that the thumb must clear (None: the table)
-HANDLES = {"kettle": ((0.011, 0.045, 0.011), 0.055), "cup": ((0.007, 0.02, 0.012), None)}
+HANDLES = {"kettle": ((0.011, 0.045, 0.011), 0.055), "cup": ((0.007, 0.02, 0.016), None)}
 DROP_OFFSETS = {"bowl": (0.0, 0.025), "drawer": (0.0, 0.06), "tray": (-0.01, 0.055)}
 
 
