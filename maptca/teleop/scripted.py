@@ -296,8 +296,7 @@ class ScriptedOperator:
         self.pour_yaw[arm] = yaw
         # roll about the hand axis; the sign that turns the spout (+y of the kettle) downward
         sign = -1.0 if arm == "right" else 1.0
-        n = 60
-        for i in range(1, n + 1):
+        for i in range(1, 91):
             roll = sign * POUR_ROLL * min(1.0, i / 30)
             q = palm_down_quat(yaw, roll)
             tip, mouth = env.data.site_xpos[tip_id], env.data.site_xpos[mouth_id]
@@ -306,7 +305,7 @@ class ScriptedOperator:
             err = np.zeros(3)
             err[:2] = mouth[:2] - tip[:2]
             err[2] = (mouth[2] + POUR_TIP_ABOVE) - tip[2]
-            pos = self.layer.pos[arm] + np.clip(0.3 * err, -0.006, 0.006)
+            pos = self.layer.pos[arm] + np.clip(0.5 * err, -0.008, 0.008)
             yield pos, q, 1.0
         yield from self._wait(arm, 6)
 
