@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from maptca.sim.env import BimanualEnv
-from maptca.sim.geometry import mat_to_quat, palm_down_quat, quat_to_mat, slerp, yaw_of
+from maptca.sim.geometry import mat_to_quat, palm_down_quat, quat_to_mat, slerp, tilt_of, yaw_of
 from maptca.sim.objects import ObjectSpec, get_object
 from maptca.sim.plans import PAStep, reference_plan
 from maptca.sim.predicates import REST_SPEED
@@ -35,6 +35,7 @@ SPEED = 0.012            # m per control step in free motion (0.3 m/s)
 CARRY_SPEED = 0.008      # m per control step with an object in the hand (0.2 m/s)
 PRE_SYNERGY = np.array([0.0, 1 / 3, 2 / 3, 1.0])
 POUR_ROLL = np.deg2rad(70)
+POUR_ROLL_MAX = np.deg2rad(100)   # the most the hand rolls to make up for the kettle turning in the grip
 POUR_TIP_ABOVE = 0.06   # m: the spout tip is servoed this far above the cup's mouth
 # per-arm drop point in shared containers: (dx, dy toward the arm's own side) from the centre, m
 MOVABLE_CONTAINERS = ("drawer", "tray")
@@ -296,18 +297,23 @@ class ScriptedOperator:
         self.pour_yaw[arm] = yaw
         # roll about the hand axis; the sign that turns the spout (+y of the kettle) downward
         sign = -1.0 if arm == "right" else 1.0
-        for i in range(1, 91):
-            roll = sign * POUR_ROLL * min(1.0, i / 30)
-            q = palm_down_quat(yaw, roll)
+        kettle = env.h.body_id["kettle"]
+        extra, streak = 0.0, 0
+        for i in range(1, 121):
+            tilt = tilt_of(env.data.xquat[kettle])
+            if i > 30 and tilt < POUR_ROLL - 0.1:
+                # the kettle turns back in the grip under its own weight: roll the hand further to make up
+                extra = min(extra + 0.02, POUR_ROLL_MAX - POUR_ROLL)
+            roll = sign * (POUR_ROLL * min(1.0, i / 30) + extra)
+            streak = streak + 1 if env.pred.pouring() else 0
+            if streak >= 4:
+                break   # pouring steadily: done
             tip, mouth = env.data.site_xpos[tip_id], env.data.site_xpos[mouth_id]
-            if i > 10 and env.pred.pouring():
-                break   # pouring: stop correcting, keep the pose
             err = np.zeros(3)
             err[:2] = mouth[:2] - tip[:2]
             err[2] = (mouth[2] + POUR_TIP_ABOVE) - tip[2]
             pos = self.layer.pos[arm] + np.clip(0.5 * err, -0.008, 0.008)
-            yield pos, q, 1.0
-        yield from self._wait(arm, 6)
+            yield pos, palm_down_quat(yaw, roll), 1.0
 
     def _skill_push(self, step: PAStep) -> Iterator[Target]:
         arm, body = step.arm, step.body
