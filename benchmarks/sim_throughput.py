@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> dict:
         venv.step(_command(k, args.envs))
 
     def vector_rate() -> tuple[float, float | None, float | None]:
-        """Total env steps/s; the mean share of one core each worker got; and how many cores other processes
+        """Total env steps/s; the mean share of one core each worker (this process included) got; and how many cores other processes
         on the machine used meanwhile (the contention that bounds vector_vs_single on a shared machine)."""
         c0, b0, p0, t0 = _cpu_seconds(venv.worker_pids), _busy_cpu_seconds(), time.process_time(), time.perf_counter()
         rate = _rate(vector, secs) * args.envs
@@ -116,7 +116,8 @@ def main(argv: list[str] | None = None) -> dict:
             time.perf_counter() - t0
         if None in (c0, c1, b0, b1):
             return rate, None, None
-        return rate, (c1 - c0) / (dt * args.workers), max(0.0, ((b1 - b0) - (c1 - c0) - (p1 - p0)) / dt)
+        # this process steps one chunk itself, so its CPU time counts as a worker's
+        return rate, ((c1 - c0) + (p1 - p0)) / (dt * args.workers), max(0.0, ((b1 - b0) - (c1 - c0) - (p1 - p0)) / dt)
 
     vector(0)   # warm up the pipes
     res = {"physics": [], "single": [], "vector": [], "single_after": []}

@@ -86,8 +86,9 @@ class ArmIK:
         return q[int(np.argmin(cost))]
 
     def _unwrap(self, sols: np.ndarray, q_arm: np.ndarray) -> np.ndarray:
-        """Each solution (K, 6) moved joint-wise to the 2-pi copy nearest q_arm and folded into the limits;
-        those that still break a limit are dropped."""
-        q = sols + TWO_PI * np.round((q_arm - sols) / TWO_PI)
-        q = np.where(q < self.lo, q + TWO_PI, np.where(q > self.hi, q - TWO_PI, q))
-        return q[np.all((q >= self.lo) & (q <= self.hi), axis=1)]
+        """Each solution (K, 6) moved joint-wise to the 2-pi copy nearest q_arm and folded back into the limits
+        when that copy lies past one; those that still break a limit are dropped."""
+        q = q_arm + (sols - q_arm + np.pi) % TWO_PI - np.pi
+        q = np.where(q < self.lo, q + TWO_PI, q)
+        q = np.where(q > self.hi, q - TWO_PI, q)
+        return q[((q >= self.lo) & (q <= self.hi)).all(axis=1)]

@@ -5,7 +5,8 @@ a round trip through a pipe costs tens of microseconds plus pickling. Gymnasium'
 one process per env, so on a 2-core machine 8 envs mean 8 processes fighting over 2 cores and 8 messages
 per step. Here each of ``num_workers`` (default ``min(2, N)``) processes owns a contiguous chunk of envs and
 steps them all on one message, so IPC and context switches are amortised over the chunk and the process
-count matches the cores. ``mujoco.rollout`` (and the batch API) would parallelise physics on threads, but it
+count matches the cores. The calling process is one of the workers (it steps chunk 0 while the subprocesses
+step theirs): a caller that only waited would cost a wake-up per step and leave a core idle. ``mujoco.rollout`` (and the batch API) would parallelise physics on threads, but it
 needs the whole control sequence in advance (open loop); a policy chooses each action from the last
 observation (closed loop) and our step also runs IK and predicates in Python, so processes it is.
 
@@ -106,7 +107,8 @@ class VectorEnv:
         env_factory: an `EnvConfig` (a `BimanualEnv` is built from it in each worker) or a picklable
             zero-argument callable that returns an env (a module-level function or ``functools.partial``).
         num_envs: N.
-        num_workers: worker processes; default ``min(2, N)``; 0 steps every env in this process.
+        num_workers: processes that step envs, this one included (it steps chunk 0; ``num_workers - 1``
+            subprocesses step the rest); default ``min(2, N)``; 0 or 1 steps every env in this process.
         start_method: multiprocessing start method; "spawn" (default) is safe with torch and threads.
     """
 
@@ -129,8 +131,11 @@ class VectorEnv:
             self.single_observation_space, self.single_action_space = self._local.spaces()
             return
         self._sizes = [len(c) for c in np.array_split(np.arange(num_envs), num_workers)]
+        # this process steps chunk 0 itself while the subprocesses step the others: a worker that only waited
+        # would add a wake-up per step and leave a core idle
+        self._local = _Chunk(env_factory, self._sizes[0])
         ctx = mp.get_context(start_method)
-        for k, n in enumerate(self._sizes):
+        for k, n in enumerate(self._sizes[1:], start=1):
             parent, child = ctx.Pipe()
             p = ctx.Process(target=_worker, args=(child, env_factory, n), name=f"VectorEnv-worker-{k}",
                             daemon=True)
@@ -139,7 +144,7 @@ class VectorEnv:
             self._conns.append(parent)
             self._procs.append(p)
         try:
-            spaces = self._gather()
+            spaces = [self._local.spaces()] + self._gather()
         except BaseException:
             self.close()
             raise
@@ -175,7 +180,7 @@ class VectorEnv:
 
     @property
     def worker_pids(self) -> list[int]:
-        """Process ids of the workers (empty in-process)."""
+        """Process ids of the worker subprocesses (chunk 0 runs in this process)."""
         return [p.pid for p in self._procs]
 
     def close(self) -> None:
@@ -220,14 +225,18 @@ class VectorEnv:
     def _call(self, cmd: str, payloads: list) -> list:
         if self.closed:
             raise RuntimeError("VectorEnv is closed")
-        if self._local is not None:
-            return [getattr(self._local, cmd)(payloads[0])]
-        for k, (c, p) in enumerate(zip(self._conns, payloads)):
+        for k, (c, p) in enumerate(zip(self._conns, payloads[1:])):
             try:
                 c.send((cmd, p))
             except (BrokenPipeError, OSError):
                 self._died(k)
-        return self._gather()
+        try:
+            local = getattr(self._local, cmd)(payloads[0])
+        except Exception:  # noqa: BLE001 - reported like a worker's error, with its traceback
+            tb = traceback.format_exc()
+            self.close()
+            raise RuntimeError(f"VectorEnv worker 0 (envs {self._env_range(0)}, in this process) raised:\n{tb}") from None
+        return [local] + self._gather()
 
     def _gather(self) -> list:
         results = []
@@ -240,18 +249,19 @@ class VectorEnv:
                 status, value = "dead", None
             if status == "error":
                 self.close()
-                raise RuntimeError(f"VectorEnv worker {k} (envs {self._env_range(k)}) raised:\n{value}")
+                raise RuntimeError(f"VectorEnv worker {k + 1} (envs {self._env_range(k + 1)}) raised:\n{value}")
             if status == "dead":
                 self._died(k)
             results.append(value)
         return results
 
     def _died(self, k: int):
+        """Worker process k (it steps chunk k + 1) is gone."""
         p = self._procs[k]
         p.join(timeout=1)
         self.close()
         raise RuntimeError(
-            f"VectorEnv worker {k} (envs {self._env_range(k)}) died with exit code {p.exitcode} before sending a "
+            f"VectorEnv worker {k + 1} (envs {self._env_range(k + 1)}) died with exit code {p.exitcode} before sending a "
             "traceback: killed, crashed in native code, or failed while starting (see its stderr; with the 'spawn' "
             "start method the main script must guard its code with `if __name__ == '__main__':`)")
 
