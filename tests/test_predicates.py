@@ -145,3 +145,16 @@ def test_unknown_names_raise_clear_errors():
         env.pred.grasp("left", "kettle")
     with pytest.raises(ValueError, match="unknown target 'sink'"):
         env.pred.region("sink")
+
+
+def test_tilt_is_true_for_the_operators_pour_over_the_held_cup():
+    env = BimanualEnv(EnvConfig(task="lh3", action_mode="task"))
+    env.reset(seed=1000)
+    from maptca.sim.plans import reference_plan
+    from maptca.teleop.scripted import ScriptedOperator
+
+    plan = reference_plan("lh3")
+    upto = [s for s in plan if s.key != "right/hold/kettle" and s.key != "left/push/cup"]
+    ep = ScriptedOperator(env).run_steps(tuple(upto))
+    assert ep.pa_results["right/tilt/kettle"], ep.pa_results
+    assert env.pred.held("right", "kettle") and env.pred.pouring()
