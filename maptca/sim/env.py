@@ -105,7 +105,6 @@ class BimanualEnv(gym.Env):
         self._nominal_inertia = self.model.body_inertia.copy()
         lo = self.model.actuator_ctrlrange[self.h.robot.actuator, 0]
         hi = self.model.actuator_ctrlrange[self.h.robot.actuator, 1]
-        self._ctrl_lo, self._ctrl_hi = lo, hi
         n_obj = len(self.h.task_bodies)
         self.observation_space = gym.spaces.Dict({
             "state": gym.spaces.Box(-np.inf, np.inf, (2 * NUM_ACTUATORS,), np.float64),
@@ -160,8 +159,7 @@ class BimanualEnv(gym.Env):
         a = self._check_action(action)
         if self.config.action_mode == "task":
             a = self.layer.command(a)
-        a = np.clip(a, self._ctrl_lo, self._ctrl_hi)
-        self.apply_joint_targets(a)
+        self.apply_joint_targets(a)   # MuJoCo clamps the targets to the actuators' ctrlrange
         self.steps += 1
         reward, terms = (0.0, {}) if self.reward_fn is None else self.reward_fn(self)
         info = self._info(terms)

@@ -41,6 +41,7 @@ class ArmIK:
         self.qadr = model.jnt_qposadr[jids]
         self.lo = model.jnt_range[jids, 0]
         self.hi = model.jnt_range[jids, 1]
+        self._lo_list, self._hi_list = self.lo.tolist(), self.hi.tolist()
         mujoco.mj_kinematics(model, self.data)
         base = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{arm}_base")
         hand = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{arm}_hand")
@@ -75,15 +76,30 @@ class ArmIK:
         closest = ur_analytic_ik.ur3.inverse_kinematics_closest(T, *q_arm)
         if not closest:
             return None
-        q = self._unwrap(np.asarray(closest[0], dtype=float)[None, :], q_arm)
-        if len(q):
-            return q[0]
+        q = self._unwrap_one(closest[0], q_arm)
+        if q is not None:
+            return q
         sols = np.asarray(ur_analytic_ik.ur3.inverse_kinematics(T), dtype=float).reshape(-1, 6)   # (<=8, 6)
         q = self._unwrap(sols[np.all(np.isfinite(sols), axis=1)], q_arm)
         if len(q) == 0:
             return None
         cost = ((q - q_arm) ** 2 * _BRANCH_WEIGHTS).sum(axis=1)
         return q[int(np.argmin(cost))]
+
+    def _unwrap_one(self, sol, q_arm: np.ndarray) -> np.ndarray | None:
+        """`_unwrap` for one solution in plain floats: six joints are cheaper as scalars than as arrays, and
+        this runs twice every control step."""
+        out = []
+        for s_j, q_j, lo, hi in zip(sol.tolist(), q_arm.tolist(), self._lo_list, self._hi_list):
+            v = q_j + (s_j - q_j + np.pi) % TWO_PI - np.pi
+            if v < lo:
+                v += TWO_PI
+            elif v > hi:
+                v -= TWO_PI
+            if not lo <= v <= hi:
+                return None
+            out.append(v)
+        return np.array(out)
 
     def _unwrap(self, sols: np.ndarray, q_arm: np.ndarray) -> np.ndarray:
         """Each solution (K, 6) moved joint-wise to the 2-pi copy nearest q_arm and folded back into the limits

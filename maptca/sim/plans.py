@@ -7,6 +7,7 @@ success against them. The planner (later) produces plans of the same shape.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 
 @dataclass(frozen=True)
@@ -25,7 +26,7 @@ class PAStep:
     target: str | None = None
     after: tuple[str, ...] = ()
 
-    @property
+    @cached_property
     def key(self) -> str:
         return f"{self.arm}/{self.pa}/{self.body}"
 

@@ -57,13 +57,22 @@ def check_arm(arm: str) -> int:
     return ARMS.index(arm)
 
 
+def _as_index(addresses: list[int]) -> np.ndarray | slice:
+    """A slice when the addresses are consecutive (a view, cheaper on the step path), else an index array."""
+    a = np.asarray(addresses, dtype=int)
+    if np.array_equal(a, np.arange(a[0], a[0] + len(a))):
+        return slice(int(a[0]), int(a[0]) + len(a))
+    return a
+
+
 @dataclass(frozen=True)
 class RobotIndex:
-    """Addresses of the robot's joints and actuators in one compiled model (scenes differ in objects)."""
+    """Addresses of the robot's joints and actuators in one compiled model (scenes differ in objects), in
+    JOINT_NAMES order: slices where consecutive (the generated scenes put the robot first), else arrays."""
 
-    qpos: np.ndarray       # (44,) qpos addresses in JOINT_NAMES order
-    dof: np.ndarray        # (44,) qvel addresses
-    actuator: np.ndarray   # (44,) actuator ids
+    qpos: np.ndarray | slice       # (44,) qpos addresses
+    dof: np.ndarray | slice        # (44,) qvel addresses
+    actuator: np.ndarray | slice   # (44,) actuator ids
 
     @classmethod
     def from_model(cls, model: mujoco.MjModel) -> "RobotIndex":
@@ -72,8 +81,8 @@ class RobotIndex:
         if min(jids) < 0 or min(aids) < 0:
             missing = [n for n, j, a in zip(JOINT_NAMES, jids, aids) if j < 0 or a < 0]
             raise ValueError(f"model lacks robot joints/actuators: {missing[:5]}")
-        return cls(qpos=model.jnt_qposadr[jids].copy(), dof=model.jnt_dofadr[jids].copy(),
-                   actuator=np.asarray(aids))
+        return cls(qpos=_as_index(model.jnt_qposadr[jids].tolist()), dof=_as_index(model.jnt_dofadr[jids].tolist()),
+                   actuator=_as_index(aids))
 
 
 def home_qpos() -> np.ndarray:
