@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import multiprocessing.connection
+import time
 import traceback
 from typing import Any, Sequence
 
@@ -77,12 +78,26 @@ class _Chunk:
             e.close()
 
 
+SPIN_SECONDS = 0.002   # how long a side polls before it blocks: a blocked process costs a wake-up per step
+
+
+def _wait_briefly_spinning(conn) -> None:
+    """Returns when conn has data: polls for up to SPIN_SECONDS (the next message is usually that close
+    in lockstep stepping), then blocks, so an idle vector env does not hold a core."""
+    end = time.perf_counter() + SPIN_SECONDS
+    while time.perf_counter() < end:
+        if conn.poll(0):
+            return
+    conn.poll(None)
+
+
 def _worker(conn, factory: EnvFactory, n: int) -> None:
     chunk = None
     try:
         chunk = _Chunk(factory, n)
         conn.send(("ok", chunk.spaces()))
         while True:
+            _wait_briefly_spinning(conn)
             cmd, payload = conn.recv()
             if cmd == "close":
                 break
@@ -241,8 +256,12 @@ class VectorEnv:
     def _gather(self) -> list:
         results = []
         for k, c in enumerate(self._conns):
-            # wait for the reply or the worker's death, whichever comes first
-            mp.connection.wait([c, self._procs[k].sentinel])
+            # wait for the reply or the worker's death, whichever comes first (a short spin, then block)
+            end = time.perf_counter() + SPIN_SECONDS
+            while time.perf_counter() < end and not c.poll(0):
+                pass
+            if not c.poll(0):
+                mp.connection.wait([c, self._procs[k].sentinel])
             try:
                 status, value = c.recv() if c.poll() else ("dead", None)
             except (EOFError, OSError):
