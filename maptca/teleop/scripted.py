@@ -59,14 +59,6 @@ class Episode:
         return bool(self.pa_results) and all(self.pa_results.values())
 
 
-def _geom_spec(model: mujoco.MjModel, geom: str, name: str) -> ObjectSpec:
-    """An ObjectSpec for a scene part that is not in the catalogue (LH#3's cup), read from its geom."""
-    g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, geom)
-    t = {int(mujoco.mjtGeom.mjGEOM_CYLINDER): "cylinder", int(mujoco.mjtGeom.mjGEOM_BOX): "box"}[int(model.geom_type[g])]
-    size = tuple(float(x) for x in model.geom_size[g][: 2 if t == "cylinder" else 3])
-    return ObjectSpec(name, "fixture", t, size, float(model.body_mass[model.geom_bodyid[g]]), (1, 1, 1, 1))
-
-
 class ScriptedOperator:
     """Performs PAs and whole LH tasks on a `BimanualEnv` created with ``action_mode="task"``."""
 
@@ -92,8 +84,6 @@ class ScriptedOperator:
     def _spec(self, body: str) -> ObjectSpec:
         if body in self.slot_objects:
             return get_object(self.slot_objects[body])
-        if body == "cup":
-            return _geom_spec(self.env.model, "cup_geom", "cup")   # its body, for heights; grasped by the handle
         raise ValueError(f"no grasp preset for {body!r}")
 
     # --- the device: one control step --------------------------------------------------------------------
