@@ -11,7 +11,7 @@ Measures, on one task scene at the env's own substeps per control step:
 The four are interleaved in rounds and summarised by medians, because these machines are shared and noisy:
 compare the ratios, not the absolute rates. The last line is one JSON object.
 
-    python -m benchmarks.sim_throughput [--quick] [--task lh1] [--envs 8] [--workers 2]
+    python -m benchmarks.sim_throughput [--quick] [--task lh1] [--envs 16] [--workers 2]
 """
 
 from __future__ import annotations
@@ -78,7 +78,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="short run (< 60 s)")
     ap.add_argument("--task", default="lh1", choices=sorted(TASKS))
-    ap.add_argument("--envs", type=int, default=8)
+    # 8 envs per process: enough to amortise the lockstep exchange, and what a training run here uses
+    ap.add_argument("--envs", type=int, default=16)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=None)
     ap.add_argument("--seconds", type=float, default=None, help="per measurement")
