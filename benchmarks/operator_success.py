@@ -3,8 +3,8 @@
     python -m benchmarks.operator_success [--quick] [--episodes N] [--variants lh1,lh2_unseen]
 
 The last line printed is one JSON object: per variant the success rate of every reference-plan step
-(``"{arm}/{pa}/{object}"``) and of the whole task, then ``min_pa_success`` over the seen variants and
-``min_pa_success_unseen``. Target: every PA of every seen task >= 0.95.
+(``"{arm}/{pa}/{object}"``) and of the whole task, plus ``pull`` (no LH plan has it: each arm opens LH#2's
+closed drawer), then ``min_pa_success`` over the seen variants and pull, and ``min_pa_success_unseen``. Target: every PA of every seen task >= 0.95.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from maptca.sim.env import BimanualEnv, EnvConfig
 from maptca.sim.tasks import VARIANTS, variant
-from maptca.teleop.scripted import ScriptedOperator
+from maptca.teleop.scripted import ScriptedOperator, run_pa
 
 
 def run_variant(name: str, episodes: int, seed0: int = 1000) -> dict:
@@ -45,6 +45,19 @@ def run_variant(name: str, episodes: int, seed0: int = 1000) -> dict:
     }
 
 
+def run_pull(episodes: int, seed0: int = 2000) -> dict:
+    """Pull is no step of the four LH plans: it is measured on its own, each arm opening LH#2's closed drawer."""
+    env = BimanualEnv(EnvConfig(task="lh2", action_mode="task", track_pa=False, drawer_start=0.0))
+    rates = {}
+    for arm in ("left", "right"):
+        wins = 0
+        for k in tqdm(range(episodes), desc=f"pull/{arm}", file=sys.stderr, leave=False):
+            env.reset(seed=seed0 + k)
+            wins += int(run_pa(env, "pull", arm, record=False).pa_results[f"{arm}/pull/drawer"])
+        rates[f"{arm}/pull/drawer"] = round(wins / episodes, 3)
+    return {"task": "lh2", "drawer_start": 0.0, "episodes": episodes, "pa_success": rates}
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="2 episodes per variant (about a minute)")
@@ -61,6 +74,8 @@ def main(argv: list[str] | None = None) -> dict:
         r = results[v]
         print(f"{v}: task {r['task_success']:.2f}, worst PA {min(r['pa_success'].values()):.2f} "
               f"({r['seconds']} s)", flush=True)
+    results["pull"] = run_pull(n)
+    print(f"pull: worst arm {min(results['pull']['pa_success'].values()):.2f}", flush=True)
     seen = [min(r["pa_success"].values()) for v, r in results.items() if not v.endswith("_unseen")]
     unseen = [min(r["pa_success"].values()) for v, r in results.items() if v.endswith("_unseen")]
     out = {"episodes_per_variant": n, "variants": results,

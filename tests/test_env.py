@@ -51,6 +51,8 @@ def test_bad_inputs_raise_errors_that_name_the_value_and_the_choices():
         EnvConfig(action_mode="torque")
     with pytest.raises(ValueError, match=r"friction"):
         Randomization(friction=(1.2, 0.8))
+    with pytest.raises(ValueError, match=r"drawer_start.*0.22.*0.5"):
+        BimanualEnv(EnvConfig(task="lh2", drawer_start=0.5))
     env = BimanualEnv(EnvConfig(task="lh1"))
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"shape \(44,\).*\(43,\)"):

@@ -33,3 +33,13 @@ def test_operator_requires_the_task_space_env_and_valid_pa_names():
         run_pa(env, "tilt", "left")
     with pytest.raises(ValueError, match="unknown arm 'middle'"):
         run_pa(env, "grasp", "middle")
+
+
+def test_scripted_operator_pulls_the_closed_drawer_open_with_either_arm():
+    for arm in ("left", "right"):
+        env = BimanualEnv(EnvConfig(task="lh2", action_mode="task", drawer_start=0.0))
+        env.reset(seed=0)
+        assert env.pred.drawer_opening() < 0.01
+        ep = run_pa(env, "pull", arm)
+        assert ep.pa_results == {f"{arm}/pull/drawer": True}
+        assert env.pred.drawer_opening() >= 0.10

@@ -63,6 +63,7 @@ class EnvConfig:
     action_mode: str = "joint"          # "joint" or "task"
     randomization: Randomization = field(default_factory=Randomization)
     track_pa: bool = True               # evaluate the reference plan's predicates every step
+    drawer_start: float = DRAWER_START  # LH#2: drawer opening at reset (m; 0 = closed, for pull demonstrations)
 
     def __post_init__(self):
         check_task(self.task)
@@ -72,6 +73,8 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.action_mode must be 'joint' or 'task'; got {self.action_mode!r}")
         if self.control_dt <= 0:
             raise ValueError(f"EnvConfig.control_dt must be > 0; got {self.control_dt}")
+        if self.drawer_start < 0:
+            raise ValueError(f"EnvConfig.drawer_start must be >= 0 m; got {self.drawer_start}")
 
 
 RewardFn = Callable[["BimanualEnv"], tuple[float, dict[str, float]]]
@@ -90,6 +93,11 @@ class BimanualEnv(gym.Env):
         self.model = compile_scene(config.task, self.objects)
         self.data = mujoco.MjData(self.model)
         self.h = SceneHandles.from_model(self.model)
+        if self.h.drawer_qpos >= 0:
+            travel = float(self.model.jnt_range[self.model.joint("drawer_slide").id][1])
+            if config.drawer_start > travel:
+                raise ValueError(f"EnvConfig.drawer_start must be within the drawer's travel [0, {travel}] m; "
+                                 f"got {config.drawer_start}")
         self.pred = Predicates(self.model, self.data, self.h)
         self.layer = TaskSpaceLayer(self.model)
         self.plan: tuple[PAStep, ...] = reference_plan(config.task)
@@ -132,7 +140,7 @@ class BimanualEnv(gym.Env):
         m.body_inertia[:] = self._nominal_inertia
         self.delay = 0
         if self.h.drawer_qpos >= 0:
-            d.qpos[self.h.drawer_qpos] = DRAWER_START
+            d.qpos[self.h.drawer_qpos] = self.config.drawer_start
         if rz.enabled:
             for body, adr in self.h.free_qpos.items():
                 slot = body.startswith("obj_")

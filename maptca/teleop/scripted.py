@@ -26,7 +26,7 @@ from maptca.sim.predicates import REST_SPEED
 from maptca.sim.robot import ARMS, HAND_CLOSED, HAND_OPEN, HOME_ARM, check_arm
 from maptca.sim.targets import POUR_HEIGHT, POUR_SPOT
 from maptca.sim.task_space import CMD_PER_ARM, MAX_DPOS
-from maptca.teleop.grasp import GraspPlan, plan_grasp
+from maptca.teleop.grasp import GraspPlan, plan_grasp, thumb_joints_for
 
 Target = tuple[np.ndarray, np.ndarray, float]   # site position, orientation, trigger closure
 CARRY_CLEARANCE = 0.03   # m above a target's rim (or a drawer's front) while carrying
@@ -36,6 +36,8 @@ CARRY_SPEED = 0.008      # m per control step with an object in the hand (0.2 m/
 PRE_SYNERGY = np.array([0.0, 1 / 3, 2 / 3, 1.0])
 POUR_ROLL = np.deg2rad(70)
 POUR_ROLL_MAX = np.deg2rad(100)   # the most the hand rolls to make up for the kettle turning in the grip
+PULL_HOOK = (-0.085, -0.03)  # grasp site relative to the drawer handle (dx, dz) when hooking it
+PULL_HOOK_CLOSURE = 0.6     # how far the hooking fingers curl (fraction of the power grasp)
 POUR_TIP_ABOVE = 0.06   # m: the spout tip is servoed this far above the cup's mouth
 # per-arm drop point in shared containers: (dx, dy toward the arm's own side) from the centre, m
 MOVABLE_CONTAINERS = ("drawer", "tray")
@@ -364,20 +366,20 @@ class ScriptedOperator:
     def _skill_pull(self, step: PAStep) -> Iterator[Target]:
         env = self.env
         arm = step.arm
-        hook = np.stack([HAND_OPEN, 0.5 * (HAND_OPEN + HAND_CLOSED)])
-        hook[:, 12:] = HAND_OPEN[12:]    # thumb stays out of the way
+        hook = np.stack([HAND_OPEN, HAND_OPEN + PULL_HOOK_CLOSURE * (HAND_CLOSED - HAND_OPEN)])
+        hook[:, 12:] = thumb_joints_for(-0.035, -0.03, arm)   # thumb tucked under the palm, out of the way
         self.layer.set_synergy(arm, np.array([0.0, 1.0]), hook)
         handle = env.data.site_xpos[env.h.site_id["drawer_handle"]].copy()
         quat = palm_down_quat(0.0)
-        # fingertips hook behind the bar: the fingers' middle joints sit above the bar, tips curl down past it
-        above = handle + np.array([-0.085, 0.0, 0.06])
-        yield from self._line(arm, above + np.array([0, 0, 0.05]), quat, 0.0)
+        # the fingers reach over the bar and curl down behind it, then the hand draws back
+        above = handle + np.array([PULL_HOOK[0], 0.0, PULL_HOOK[1]])
+        yield from self._line(arm, above + np.array([0, 0, 0.06]), quat, 0.0)
         yield from self._line(arm, above, quat, 0.0, speed=0.006)
         yield from self._line(arm, above, quat, (0.0, 1.0), min_steps=12)
-        for _ in range(60):
+        for _ in range(80):
             if env.pred.drawer_opening() >= 0.13:
                 break
-            yield self.layer.pos[arm] + np.array([-0.005, 0, 0]), quat, 1.0
+            yield self.layer.pos[arm] + np.array([-0.004, 0, 0]), quat, 1.0
         yield from self._line(arm, self.layer.pos[arm], quat, (1.0, 0.0), min_steps=6)
         yield from self._line(arm, self.layer.pos[arm] + np.array([0, 0, 0.08]), quat, 0.0)
 
