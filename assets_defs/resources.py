@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 from dagster import ConfigurableResource
+
+from maptca.io_utils import atomic_dir
 
 
 class Storage(ConfigurableResource):
@@ -17,34 +14,20 @@ class Storage(ConfigurableResource):
 
     Attributes:
         root: folder for all artifacts; relative paths are taken from the working directory.
+        datasets_root: folder for LeRobot datasets (``datasets/`` of the project by default).
     """
 
     root: str = "outputs"
+    datasets_root: str = "datasets"
+
+    def dataset_path(self, repo_id: str) -> Path:
+        """Where the LeRobot dataset `repo_id` lives: ``datasets_root/repo_id`` (lerobot's own layout)."""
+        return Path(self.datasets_root).resolve() / repo_id
 
     def path(self, *parts: str) -> Path:
         """The absolute path of ``root/parts...`` (not created)."""
         return Path(self.root).resolve().joinpath(*parts)
 
-    @contextmanager
-    def atomic_dir(self, *parts: str) -> Iterator[Path]:
-        """Yields an empty temp folder beside ``root/parts...``; on success it replaces that folder.
-
-        The temp folder lives in the same parent, so the final ``os.replace`` is an atomic rename. If the body
-        raises, the temp folder is removed and the previous artifact stays in place.
-        """
-        final = self.path(*parts)
-        final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
-        try:
-            yield tmp
-            if final.exists():
-                # rename(2) cannot replace a non-empty folder: move the old one aside first, then drop it.
-                old = Path(tempfile.mkdtemp(prefix=f".{final.name}.old-", dir=final.parent))
-                os.replace(final, old / final.name)
-                os.replace(tmp, final)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(tmp, final)
-        finally:
-            if tmp.exists():
-                shutil.rmtree(tmp, ignore_errors=True)
+    def atomic_dir(self, *parts: str):
+        """`maptca.io_utils.atomic_dir` on ``root/parts...``: the folder is replaced whole or not at all."""
+        return atomic_dir(self.path(*parts))

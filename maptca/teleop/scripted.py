@@ -13,7 +13,7 @@ when the steps it waits for are finished.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterator
+from typing import Callable, Iterator
 
 import mujoco
 import numpy as np
@@ -55,6 +55,7 @@ class Episode:
     frames: list[dict] = field(default_factory=list)
     pa_results: dict[str, bool] = field(default_factory=dict)   # step key -> success at the skill's end
     pa_spans: dict[str, tuple[int, int]] = field(default_factory=dict)   # step key -> (first, last) frame
+    steps: tuple[PAStep, ...] = ()   # the plan steps this episode ran
 
     @property
     def success(self) -> bool:
@@ -64,7 +65,9 @@ class Episode:
 class ScriptedOperator:
     """Performs PAs and whole LH tasks on a `BimanualEnv` created with ``action_mode="task"``."""
 
-    def __init__(self, env: BimanualEnv):
+    def __init__(self, env: BimanualEnv, frame_extras: Callable[[], dict] | None = None):
+        """`frame_extras`, if given, is called before every control step; its dict is added to the frame
+        recorded for that step (e.g. a camera image of the state the action was chosen in)."""
         if env.config.action_mode != "task":
             raise ValueError("the scripted operator drives the task-space layer: create the env with "
                              f"action_mode='task' (got {env.config.action_mode!r})")
@@ -75,6 +78,7 @@ class ScriptedOperator:
         self.slot_objects = dict(zip(("obj_a", "obj_b"), env.objects))
         self.pour_yaw: dict[str, float] = {}   # arm -> hand heading while it is tilted in a pour
         self._last_obs = env._obs()
+        self.frame_extras = frame_extras
 
     # --- scene queries -----------------------------------------------------------------------------------
     def _pos(self, body: str) -> np.ndarray:
@@ -105,12 +109,14 @@ class ScriptedOperator:
             c[3:6] = rv
             c[6] = closure
         obs_before = self._last_obs
+        extras = self.frame_extras() if self.frame_extras is not None and self.episode is not None else {}
         obs, _, _, _, info = self.env.step(cmd)
         self._last_obs = obs
         if self.episode is not None:
             self.episode.frames.append({
                 "state": obs_before["state"], "environment_state": obs_before["environment_state"],
                 "action": self.layer.joints.copy(), "command": cmd, "pa_success": info.get("pa_success", {}),
+                **extras,
             })
 
     # --- motion primitives (generators yielding one arm's target per step) -------------------------------
@@ -388,8 +394,8 @@ class ScriptedOperator:
         """Runs plan steps with both arms concurrently; returns the recorded episode."""
         env = self.env
         self._last_obs = env._obs()
-        self.episode = Episode(env.config.task) if record else None
-        ep = self.episode or Episode(env.config.task)
+        self.episode = Episode(env.config.task, steps=tuple(steps)) if record else None
+        ep = self.episode or Episode(env.config.task, steps=tuple(steps))
         queues = {arm: [s for s in steps if s.arm == arm] for arm in ARMS}
         done: set[str] = set()
         current: dict[str, tuple[PAStep, Iterator[Target], int] | None] = {arm: None for arm in ARMS}
@@ -422,6 +428,12 @@ class ScriptedOperator:
             if all(current[a] is None and not queues[a] for a in ARMS):
                 break
             self._step(targets)
+            if self.episode is not None:
+                # the sparse reward of each running PA: its predicate on the state this step produced
+                env.pred.refresh()
+                self.episode.frames[-1]["checks"] = {
+                    s.key: env.pred.check(s.pa, s.arm, s.body, s.target)
+                    for s, _, _ in (current[a] for a in ARMS if current[a] is not None)}
         for s in steps:
             ep.pa_results.setdefault(s.key, False)
         self.episode = None

@@ -1,0 +1,152 @@
+"""The DPA on disk: a LeRobot v3.0 dataset of PA demonstrations plus the DPA's own metadata beside it.
+
+Layout (``root`` is the dataset folder, e.g. ``datasets/maptca/dpa``)::
+
+    root/data/..., root/meta/info.json, stats.json, tasks.parquet, episodes/...   lerobot's own files
+    root/meta/dpa.json              per-PA sparse reward and success conditions, counts, failures, config
+    root/meta/dpa_episodes.parquet  per episode: PA, arm, object, target, scene, seed, success, duration
+
+Only successful demonstrations are written; failures are counted per PA and arm in ``dpa.json``. The whole
+folder is written under a temp name and renamed into place, so a reader never sees a half-written dataset.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections import Counter
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from maptca.data.features import (ACTION, ACTION_TASK_SPACE, DONE, OBS_ENV_STATE, OBS_IMAGE, OBS_STATE, REWARD,
+                                  dpa_features)
+from maptca.data.pa_specs import pa_specs
+from maptca.data.recorder import PADemo
+from maptca.io_utils import atomic_dir
+from maptca.torch_compat import ensure_torchvision_importable
+
+log = logging.getLogger(__name__)
+
+DPA_META, DPA_EPISODES = "meta/dpa.json", "meta/dpa_episodes.parquet"
+ROBOT_TYPE = "ur3_allegro_bimanual"
+FORMAT = "maptca-dpa/1"
+
+
+@dataclass
+class DPASummary:
+    """What a write produced: counts per (PA, arm) and the totals."""
+
+    root: str
+    episodes: dict[str, dict[str, int]] = field(default_factory=dict)   # "pa/arm" -> episodes written
+    frames: dict[str, dict[str, int]] = field(default_factory=dict)
+    failures: dict[str, dict[str, int]] = field(default_factory=dict)
+    total_episodes: int = 0
+    total_frames: int = 0
+    total_failures: int = 0
+
+
+def _nested(counter: Counter) -> dict[str, dict[str, int]]:
+    out: dict[str, dict[str, int]] = {}
+    for (p, arm), n in sorted(counter.items()):
+        out.setdefault(p, {})[arm] = int(n)
+    return out
+
+
+def write_dpa(demos: Iterable[PADemo], root: str | Path, repo_id: str, fps: int,
+              image_shape: tuple[int, int, int] | None = None, config: dict | None = None) -> DPASummary:
+    """Writes the successful demos of `demos` as the LeRobot dataset at `root` (replacing it atomically).
+
+    Args:
+        demos: PA demonstrations in the order they should be stored (failed ones are counted, not stored).
+        root: the dataset folder (created; an existing one is replaced only once the new one is complete).
+        repo_id: the dataset's label (no network is used).
+        fps: control rate of the demos.
+        image_shape: (H, W, 3) when the demos carry camera images.
+        config: the settings that produced the demos, stored in ``meta/dpa.json``.
+    """
+    ensure_torchvision_importable()
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root).resolve()
+    episodes, frames, failures = Counter(), Counter(), Counter()
+    rows = []
+    with atomic_dir(root) as tmp:
+        # lerobot creates the dataset folder itself and refuses an existing one
+        ds = LeRobotDataset.create(repo_id, fps, root=tmp / "ds", features=dpa_features(image_shape),
+                                   robot_type=ROBOT_TYPE, use_videos=False)
+        try:
+            for demo in demos:
+                key = (demo.pa, demo.arm)
+                if not demo.success:
+                    failures[key] += 1
+                    continue
+                _add_episode(ds, demo, image_shape is not None)
+                rows.append(_episode_row(len(rows), demo, fps))
+                episodes[key] += 1
+                frames[key] += demo.length
+        finally:
+            ds.finalize()
+        if not rows:
+            raise ValueError(f"no successful demonstration to write ({sum(failures.values())} failed)")
+        out = tmp / "ds"
+        pq.write_table(pa.Table.from_pylist(rows), out / DPA_EPISODES)
+        summary = DPASummary(str(root), _nested(episodes), _nested(frames), _nested(failures),
+                             len(rows), int(sum(frames.values())), int(sum(failures.values())))
+        meta = {"format": FORMAT, "repo_id": repo_id, "fps": fps, "pa_specs": pa_specs(),
+                "summary": asdict(summary), "config": config or {}}
+        (out / DPA_META).write_text(json.dumps(meta, indent=1, default=str))
+        # the finished dataset becomes the temp folder's content, then the whole folder is swapped in
+        for p in out.iterdir():
+            p.rename(tmp / p.name)
+        out.rmdir()
+    log.info("DPA: %d episodes, %d frames, %d failed demos -> %s", summary.total_episodes, summary.total_frames,
+             summary.total_failures, root)
+    return summary
+
+
+def _add_episode(ds, demo: PADemo, with_images: bool) -> None:
+    state = demo.state.astype(np.float32)
+    env_state = demo.environment_state.astype(np.float32)
+    action = demo.action.astype(np.float32)
+    command = demo.command.astype(np.float32)
+    reward = demo.reward.astype(np.float32)
+    last = demo.length - 1
+    for t in range(demo.length):
+        frame = {OBS_STATE: state[t], OBS_ENV_STATE: env_state[t], ACTION: action[t], ACTION_TASK_SPACE: command[t],
+                 REWARD: reward[t:t + 1], DONE: np.array([t == last]), "task": demo.language}
+        if with_images:
+            frame[OBS_IMAGE] = demo.images[t]
+        ds.add_frame(frame)
+    ds.save_episode()
+
+
+def _episode_row(index: int, demo: PADemo, fps: int) -> dict:
+    return {"episode_index": index, "pa": demo.pa, "arm": demo.arm, "body": demo.body, "object": demo.object,
+            "target": demo.target, "task": demo.task, "session": demo.session, "seed": demo.seed,
+            "success": demo.success, "length": demo.length, "duration_s": demo.length / fps,
+            "language": demo.language, "start_frame": demo.start_frame,
+            "reward_steps": int(np.count_nonzero(demo.reward))}
+
+
+def read_dpa_meta(root: str | Path) -> tuple[dict, list[dict]]:
+    """(``dpa.json`` contents, per-episode rows) of the DPA at `root`."""
+    root = Path(root)
+    meta_path, ep_path = root / DPA_META, root / DPA_EPISODES
+    for p in (meta_path, ep_path):
+        if not p.exists():
+            raise FileNotFoundError(f"{p} is missing: {root} is not a DPA dataset (or was not completely written)")
+    return json.loads(meta_path.read_text()), pq.read_table(ep_path).to_pylist()
+
+
+def load_dpa(root: str | Path, repo_id: str | None = None):
+    """The DPA at `root` as a ``LeRobotDataset`` (offline)."""
+    ensure_torchvision_importable()
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    meta, _ = read_dpa_meta(root)
+    return LeRobotDataset(repo_id or meta["repo_id"], root=Path(root))
