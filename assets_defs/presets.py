@@ -14,9 +14,11 @@ import copy
 from typing import Any
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "smoke": {"ops": {}},
-    "default": {"ops": {}},
-    "paper": {"ops": {}},
+    # one recording round: every (PA, arm) demonstrated about once; a few seconds of simulation
+    "smoke": {"ops": {"pa_dataset": {"config": {"rounds": 1, "rrd_episodes_per_pa": 1}}}},
+    # enough demos per PA and arm for retrieval and LH-demo synthesis, about a minute here
+    "default": {"ops": {"pa_dataset": {"config": {"rounds": 6}}}},
+    "paper": {"ops": {"pa_dataset": {"config": {"rounds": 50, "workers": 8}}}},
 }
 
 

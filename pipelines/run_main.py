@@ -1,10 +1,13 @@
 """Materializes every asset for every scene variant against the persistent Dagster instance at $DAGSTER_HOME.
 
-    python -m pipelines.run_main --preset default [--partitions lh1 lh3] [--output-root outputs] [--force]
+    python -m pipelines.run_main --preset default [--partitions lh1 lh3] [--set pa_dataset.rounds=3]
+        [--output-root outputs] [--datasets-root datasets] [--force]
 
-Incremental: an asset is recomputed for a partition only when it has no materialization there yet, when its
-code version or its config (preset section plus resource config) changed since, or when the artifact its
-``path`` metadata names is gone; whatever is downstream of a recomputed asset is recomputed with it.
+Incremental: an asset is recomputed (for a partition) only when it has no materialization there yet, when its
+code version or its config (preset section plus resource config) changed since, when the artifact its
+``path`` metadata names is gone, or when an asset it depends on was materialized after it; so whatever is
+downstream of a recomputed asset is recomputed with it. Assets run in dependency order, in stages: an
+unpartitioned stage is one run, a partitioned stage one run per partition.
 The runs show up in the Dagster UI (``make dev``) because both use the same $DAGSTER_HOME.
 """
 
@@ -21,12 +24,13 @@ from typing import Any
 
 from dagster import AssetKey, AssetRecordsFilter, AssetSelection, DagsterInstance, materialize
 
-from assets_defs import ALL_ASSETS, Storage
+from assets_defs import ALL_ASSETS, ALL_CHECKS, Storage
 from assets_defs.partitions import variant_partitions
 from assets_defs.presets import PRESETS, run_config
 
 CODE_VERSION_TAG = "dagster/code_version"
 CONFIG_TAG = "maptca/config_hashes"   # run tag: JSON {asset key: hash of the config it ran with}
+UNPARTITIONED = "-"
 
 
 def ensure_dagster_home() -> Path:
@@ -47,45 +51,89 @@ def config_hashes(config: dict[str, Any], storage: Storage) -> dict[str, str]:
     for assets_def in ALL_ASSETS:
         for key in assets_def.keys:
             section = config.get("ops", {}).get(key.to_python_identifier())
-            blob = json.dumps({"op": section, "storage": str(storage.path())}, sort_keys=True, default=str)
+            blob = json.dumps({"op": section, "storage": storage.model_dump()}, sort_keys=True, default=str)
             out[key.to_user_string()] = hashlib.sha256(blob.encode()).hexdigest()[:12]
     return out
 
 
-def stale_keys(instance: DagsterInstance, partition: str, hashes: dict[str, str]) -> list[AssetKey]:
-    """Asset keys whose latest materialization of `partition` is missing or out of date (see module doc)."""
-    stale = []
-    for assets_def in ALL_ASSETS:
-        for key in assets_def.keys:
-            if _is_stale(instance, key, partition, assets_def.code_versions_by_key.get(key), hashes):
-                stale.append(key)
-    return stale
+def _assets_by_key() -> dict[AssetKey, Any]:
+    return {k: a for a in ALL_ASSETS for k in a.keys}
 
 
-def _is_stale(instance: DagsterInstance, key: AssetKey, partition: str, code_version: str | None,
-              hashes: dict[str, str]) -> bool:
-    records = instance.fetch_materializations(
-        AssetRecordsFilter(asset_key=key, asset_partitions=[partition]), limit=1).records
-    if not records:
+def _upstream(key: AssetKey) -> list[AssetKey]:
+    spec = next(s for s in _assets_by_key()[key].specs if s.key == key)
+    return [d.asset_key for d in spec.deps]
+
+
+def stages() -> list[tuple[bool, list[AssetKey]]]:
+    """The asset keys in dependency order, cut into runs of (partitioned?, keys): each stage runs once
+    (unpartitioned) or once per partition, after the stages it depends on."""
+    by_key, order, seen = _assets_by_key(), [], set()
+
+    def visit(k: AssetKey) -> None:
+        if k in seen:
+            return
+        seen.add(k)
+        for u in _upstream(k):
+            if u in by_key:
+                visit(u)
+        order.append(k)
+
+    for k in by_key:
+        visit(k)
+    out: list[tuple[bool, list[AssetKey]]] = []
+    for k in order:
+        partitioned = by_key[k].partitions_def is not None
+        if out and out[-1][0] == partitioned:
+            out[-1][1].append(k)
+        else:
+            out.append((partitioned, [k]))
+    return out
+
+
+def _latest(instance: DagsterInstance, key: AssetKey, partition: str | None):
+    flt = AssetRecordsFilter(asset_key=key, asset_partitions=[partition] if partition else None)
+    records = instance.fetch_materializations(flt, limit=1).records
+    return records[0] if records else None
+
+
+def _is_stale(instance: DagsterInstance, key: AssetKey, partition: str | None, hashes: dict[str, str]) -> bool:
+    """Whether `key` (at `partition`, None when unpartitioned) must be recomputed (see the module doc)."""
+    by_key = _assets_by_key()
+    record = _latest(instance, key, partition)
+    if record is None or record.asset_materialization is None:
         return True
-    mat = records[0].asset_materialization
-    if mat is None or mat.tags.get(CODE_VERSION_TAG) != code_version:
+    mat = record.asset_materialization
+    if mat.tags.get(CODE_VERSION_TAG) != by_key[key].code_versions_by_key.get(key):
         return True
-    run = instance.get_run_by_id(records[0].run_id)
+    run = instance.get_run_by_id(record.run_id)
     ran_with = json.loads(run.tags.get(CONFIG_TAG, "{}")) if run else {}
     if ran_with.get(key.to_user_string()) != hashes[key.to_user_string()]:
         return True
     path = mat.metadata.get("path")
-    return path is not None and not Path(str(path.value)).exists()
+    if path is not None and not Path(str(path.value)).exists():
+        return True
+    for up in _upstream(key):
+        if up not in by_key:
+            continue
+        # a partitioned upstream of an unpartitioned asset counts with its newest partition
+        up_partition = partition if by_key[up].partitions_def is not None else None
+        up_record = _latest(instance, up, up_partition)
+        if up_record is not None and up_record.timestamp > record.timestamp:
+            return True
+    return False
 
 
 def run(preset: str, partitions: Sequence[str] | None = None, output_root: str = "outputs",
-        force: bool = False, log_level: str = "WARNING") -> dict[str, list[str]]:
-    """Materializes the stale assets of each partition; returns {partition: materialized asset keys}.
+        force: bool = False, log_level: str = "WARNING", datasets_root: str = "datasets",
+        overrides: Sequence[str] = ()) -> dict[str, list[str]]:
+    """Materializes what is stale, stage by stage; returns {partition or "-": materialized asset keys}.
 
-    `log_level` is the Dagster console logger's level (all events still land in the instance and the UI).
+    Unpartitioned assets are listed under ``"-"``. `overrides` are ``"asset.field=value"`` settings on top of
+    the preset (value parsed as JSON, else a string). `log_level` is the Dagster console logger's level (all
+    events still land in the instance and the UI).
     """
-    config = run_config(preset)
+    config = apply_overrides(run_config(preset), overrides)
     config.setdefault("loggers", {"console": {"config": {"log_level": log_level}}})
     partitions = list(partitions or variant_partitions.get_partition_keys())
     bad = [p for p in partitions if p not in variant_partitions.get_partition_keys()]
@@ -93,25 +141,56 @@ def run(preset: str, partitions: Sequence[str] | None = None, output_root: str =
         raise ValueError(f"unknown partitions {bad}; valid partitions: {variant_partitions.get_partition_keys()}")
     ensure_dagster_home()
     instance = DagsterInstance.get()
-    storage = Storage(root=output_root)
+    storage = Storage(root=output_root, datasets_root=datasets_root)
     hashes = config_hashes(config, storage)
+    tags = {"maptca/preset": preset, CONFIG_TAG: json.dumps(hashes, sort_keys=True)}
     done: dict[str, list[str]] = {}
-    for partition in partitions:
-        keys = [k for a in ALL_ASSETS for k in a.keys] if force else stale_keys(instance, partition, hashes)
-        if not keys:
-            print(f"{partition}: up to date, nothing recomputed")
-            done[partition] = []
-            continue
-        selection = AssetSelection.assets(*keys).downstream()
-        t0 = time.perf_counter()
-        result = materialize(ALL_ASSETS, instance=instance, partition_key=partition, run_config=config,
-                             resources={"storage": storage}, selection=selection,
-                             tags={"maptca/preset": preset, CONFIG_TAG: json.dumps(hashes, sort_keys=True)})
-        names = sorted(e.asset_key.to_user_string() for e in result.get_asset_materialization_events())
-        print(f"{partition}: materialized {', '.join(names)} in {time.perf_counter() - t0:.1f} s "
-              f"(run {result.run_id[:8]}, preset {preset})")
-        done[partition] = names
+    for partitioned, keys in stages():
+        for partition in (partitions if partitioned else [None]):
+            label = partition or UNPARTITIONED
+            stale: list[AssetKey] = []
+            for k in keys:   # in dependency order: downstream of a stale key in this stage is stale too
+                if force or _is_stale(instance, k, partition, hashes) or any(u in stale for u in _upstream(k)):
+                    stale.append(k)
+            done.setdefault(label, [])
+            if not stale:
+                continue
+            t0 = time.perf_counter()
+            result = materialize([*ALL_ASSETS, *ALL_CHECKS], instance=instance, partition_key=partition,
+                                 run_config=_config_for(config, stale), resources={"storage": storage},
+                                 selection=AssetSelection.assets(*stale), tags=tags)
+            names = sorted(e.asset_key.to_user_string() for e in result.get_asset_materialization_events())
+            print(f"{label}: materialized {', '.join(names)} in {time.perf_counter() - t0:.1f} s "
+                  f"(run {result.run_id[:8]}, preset {preset})", flush=True)
+            done[label] += names
+    for label, names in done.items():
+        if not names:
+            print(f"{label}: up to date, nothing recomputed")
     return done
+
+
+def apply_overrides(config: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+    """`config` with each ``"asset.field=value"`` of `overrides` set in its op config."""
+    names = {k.to_python_identifier() for a in ALL_ASSETS for k in a.keys}
+    for item in overrides:
+        target, sep, raw = item.partition("=")
+        op, dot, field = target.partition(".")
+        if not sep or not dot or not field:
+            raise ValueError(f"override {item!r} must look like 'asset.field=value'")
+        if op not in names:
+            raise ValueError(f"override {item!r}: unknown asset {op!r}; valid assets: {sorted(names)}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        config.setdefault("ops", {}).setdefault(op, {}).setdefault("config", {})[field] = value
+    return config
+
+
+def _config_for(config: dict[str, Any], keys: list[AssetKey]) -> dict[str, Any]:
+    """The run config restricted to the ops of `keys` (Dagster rejects config for ops not in the run)."""
+    names = {k.to_python_identifier() for k in keys}
+    return {**config, "ops": {op: c for op, c in config.get("ops", {}).items() if op in names}}
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -119,10 +198,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--preset", default="default", choices=sorted(PRESETS))
     parser.add_argument("--partitions", nargs="+", default=None, help="subset of scene variants (default: all)")
     parser.add_argument("--output-root", default="outputs", help="artifact root (the Storage resource)")
+    parser.add_argument("--datasets-root", default="datasets", help="LeRobot dataset root (the Storage resource)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="ASSET.FIELD=VALUE",
+                        help="override one config field of the preset, e.g. --set pa_dataset.rounds=3")
     parser.add_argument("--force", action="store_true", help="recompute everything, even what is up to date")
     parser.add_argument("--log-level", default="WARNING", help="Dagster console log level (e.g. INFO, DEBUG)")
     args = parser.parse_args(argv)
-    run(args.preset, args.partitions, args.output_root, args.force, args.log_level)
+    run(args.preset, args.partitions, args.output_root, args.force, args.log_level, args.datasets_root,
+        args.overrides)
 
 
 if __name__ == "__main__":

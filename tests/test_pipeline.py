@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from dagster import DagsterInstance, Definitions, materialize
 
-from assets_defs import ALL_ASSETS, Storage
+from assets_defs import Storage
 from assets_defs.code_version import code_version_of
 from assets_defs.presets import PRESETS, run_config
 from assets_defs.scene import MJB_NAME, XML_NAME, scene
@@ -76,13 +76,17 @@ def test_scene_materializes(tmp_path, partition):
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")], "temp folders left behind"
 
 
-def test_run_main_is_incremental(tmp_path, monkeypatch, capsys):
+def test_run_main_rejects_bad_input(tmp_path, monkeypatch):
     monkeypatch.setenv("DAGSTER_HOME", str(tmp_path / "home"))
-    root = str(tmp_path / "out")
-    first = run_main.run("smoke", ["lh3"], output_root=root)
-    assert first == {"lh3": [k.to_user_string() for a in ALL_ASSETS for k in a.keys]}
-    assert (tmp_path / "home" / "dagster.yaml").exists()
-    assert run_main.run("smoke", ["lh3"], output_root=root) == {"lh3": []}
-    assert "lh3: up to date" in capsys.readouterr().out
     with pytest.raises(ValueError, match="'lh9'"):
-        run_main.run("smoke", ["lh9"], output_root=root)
+        run_main.run("smoke", ["lh9"], output_root=str(tmp_path / "out"))
+    with pytest.raises(ValueError, match="'nothing'"):
+        run_main.run("smoke", ["lh1"], output_root=str(tmp_path / "out"), overrides=["nothing.rounds=2"])
+    with pytest.raises(ValueError, match="asset.field=value"):
+        run_main.run("smoke", ["lh1"], output_root=str(tmp_path / "out"), overrides=["rounds=2"])
+
+
+def test_stages_follow_dependencies():
+    order = [k.to_user_string() for _, keys in run_main.stages() for k in keys]
+    assert order.index("scene") < order.index("pa_dataset")
+    assert [p for p, _ in run_main.stages()][:2] == [True, False]

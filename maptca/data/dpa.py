@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import json
 import logging
+import warnings
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -75,7 +77,7 @@ def write_dpa(demos: Iterable[PADemo], root: str | Path, repo_id: str, fps: int,
     root = Path(root).resolve()
     episodes, frames, failures = Counter(), Counter(), Counter()
     rows = []
-    with atomic_dir(root) as tmp:
+    with atomic_dir(root) as tmp, _quiet_lerobot():
         # lerobot creates the dataset folder itself and refuses an existing one
         ds = LeRobotDataset.create(repo_id, fps, root=tmp / "ds", features=dpa_features(image_shape),
                                    robot_type=ROBOT_TYPE, use_videos=False)
@@ -107,6 +109,25 @@ def write_dpa(demos: Iterable[PADemo], root: str | Path, repo_id: str, fps: int,
     log.info("DPA: %d episodes, %d frames, %d failed demos -> %s", summary.total_episodes, summary.total_frames,
              summary.total_failures, root)
     return summary
+
+
+@contextmanager
+def _quiet_lerobot() -> Iterator[None]:
+    """Silences what lerobot prints per episode (a datasets progress bar, two harmless conversion warnings): the
+    recording shows its own progress."""
+    import datasets
+
+    was_enabled = datasets.is_progress_bar_enabled()
+    datasets.disable_progress_bars()
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Converting input from bool", category=RuntimeWarning)
+            # datasets turns each (1,)-shaped reward/done into a scalar column value
+            warnings.filterwarnings("ignore", message="Conversion of an array with ndim > 0", category=DeprecationWarning)
+            yield
+    finally:
+        if was_enabled:
+            datasets.enable_progress_bars()
 
 
 def _add_episode(ds, demo: PADemo, with_images: bool) -> None:

@@ -1,0 +1,110 @@
+"""A rerun recording (``.rrd``) of a few DPA episodes per PA: robot links, the PA's object and target, rewards.
+
+Open it with ``rerun path/to/demos.rrd``. Episodes play one after another on the ``step`` timeline; the
+``episode_frame`` timeline restarts at 0 for each, and a text log names each episode as it starts.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import defaultdict
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import rerun as rr
+
+from maptca.data.dpa import load_dpa, read_dpa_meta
+from maptca.data.features import OBS_ENV_STATE, OBS_STATE, REWARD
+from maptca.sim.robot import ARMS, NUM_ACTUATORS, RobotIndex
+from maptca.sim.scene import compile_scene
+
+LINK_COLORS = {"left": (60, 130, 230), "right": (230, 110, 50)}
+
+
+def select_episodes(rows: list[dict], per_pa: int) -> list[dict]:
+    """Up to `per_pa` episodes of each PA, alternating arms, in dataset order."""
+    by_pa_arm: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    for r in rows:
+        by_pa_arm[(r["pa"], r["arm"])].append(r)
+    chosen = []
+    for pa in sorted({r["pa"] for r in rows}):
+        queues = [by_pa_arm[(pa, arm)] for arm in ARMS if by_pa_arm[(pa, arm)]]
+        picked, i = [], 0
+        while len(picked) < per_pa and any(queues):
+            q = queues[i % len(queues)]
+            if q:
+                picked.append(q.pop(0))
+            i += 1
+        chosen.extend(picked)
+    return sorted(chosen, key=lambda r: r["episode_index"])
+
+
+class _Kinematics:
+    """Robot link positions from joint positions, on the compiled scene of a task."""
+
+    def __init__(self, task: str):
+        self.model = compile_scene(task)
+        self.data = mujoco.MjData(self.model)
+        self.robot = RobotIndex.from_model(self.model)
+        names = [mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in range(self.model.nbody)]
+        self.bodies = {arm: [b for b, n in enumerate(names) if n.startswith(f"{arm}_")] for arm in ARMS}
+        self.segments = {arm: [(int(self.model.body_parentid[b]), b) for b in ids
+                               if int(self.model.body_parentid[b]) in ids] for arm, ids in self.bodies.items()}
+
+    def links(self, qpos: np.ndarray) -> dict[str, np.ndarray]:
+        """Per arm: (n_links, 2, 3) segments from each body to its child."""
+        self.data.qpos[self.robot.qpos] = qpos
+        mujoco.mj_kinematics(self.model, self.data)
+        x = self.data.xpos
+        return {arm: np.array([[x[p], x[c]] for p, c in segs]) for arm, segs in self.segments.items()}
+
+
+def write_dpa_recording(dataset_root: str | Path, out_path: str | Path, per_pa: int = 2) -> dict:
+    """Writes the recording of `per_pa` episodes per PA of the DPA at `dataset_root` to `out_path` (atomically).
+
+    Returns what was logged: ``{"path", "episodes": [episode indices], "frames"}``.
+    """
+    if per_pa < 1:
+        raise ValueError(f"per_pa must be >= 1; got {per_pa}")
+    out_path = Path(out_path).resolve()
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    _, rows = read_dpa_meta(dataset_root)
+    chosen = select_episodes(rows, per_pa)
+    data = load_dpa(dataset_root).hf_dataset.with_format("numpy")
+    episode_of = np.asarray(data["episode_index"]).reshape(-1)
+    state = np.stack(data[OBS_STATE])
+    env_state = np.stack(data[OBS_ENV_STATE])
+    reward = np.stack(data[REWARD]).reshape(-1)
+
+    tmp = out_path.with_name(f".{out_path.name}.tmp-{os.getpid()}")
+    rec = rr.RecordingStream("maptca_dpa")
+    rec.save(str(tmp))
+    kin: dict[str, _Kinematics] = {}
+    step = 0
+    try:
+        for row in chosen:
+            k = kin.setdefault(row["task"], _Kinematics(row["task"]))
+            idx = np.flatnonzero(episode_of == row["episode_index"])
+            title = f"episode {row['episode_index']}: {row['language']} ({row['task']}, seed {row['seed']})"
+            for t, i in enumerate(idx):
+                rec.set_time("step", sequence=step)
+                rec.set_time("episode_frame", sequence=t)
+                if t == 0:
+                    rec.log("episode", rr.TextLog(title))
+                for arm, segs in k.links(state[i, :NUM_ACTUATORS]).items():
+                    rec.log(f"world/robot/{arm}", rr.LineStrips3D(segs, colors=LINK_COLORS[arm], radii=0.008))
+                rec.log("world/object", rr.Points3D(env_state[i, :3], radii=0.03, colors=(40, 200, 90),
+                                                    labels=row["object"]))
+                if row["target"]:
+                    rec.log("world/target", rr.Points3D(env_state[i, 7:10], radii=0.04, colors=(200, 200, 40),
+                                                        labels=row["target"]))
+                else:
+                    rec.log("world/target", rr.Clear(recursive=False))
+                rec.log(f"reward/{row['pa']}", rr.Scalars(float(reward[i])))
+                step += 1
+        rec.flush()
+    finally:
+        rec.disconnect()
+    os.replace(tmp, out_path)
+    return {"path": str(out_path), "episodes": [int(r["episode_index"]) for r in chosen], "frames": step}

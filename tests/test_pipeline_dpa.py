@@ -1,0 +1,81 @@
+"""The smoke graph through run_main against one Dagster instance: incremental reruns, config changes, a kill."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from dagster import AssetCheckKey, AssetKey, DagsterInstance
+
+from assets_defs.pa_dataset import _content_hash
+from maptca.data.dpa import read_dpa_meta
+from maptca.data.integrity import check_dpa
+from maptca.data.sessions import covered_pairs
+from pipelines import run_main
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _check_passed(instance: DagsterInstance) -> bool:
+    key = AssetCheckKey(AssetKey("pa_dataset"), "pa_dataset_integrity")
+    (record,) = instance.event_log_storage.get_asset_check_execution_history(key, limit=1)
+    evaluation = record.event.dagster_event.event_specific_data
+    return bool(evaluation.passed)
+
+
+def _kill_during_dataset_write(env: dict, args: list[str], datasets: Path, timeout: float = 240) -> None:
+    """Starts run_main in a subprocess and SIGKILLs it (and its pool) once lerobot has written episodes into
+    the dataset's temp folder."""
+    proc = subprocess.Popen([sys.executable, "-m", "pipelines.run_main", *args], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            assert proc.poll() is None, "run_main finished before it could be interrupted"
+            tmp = list((datasets / "maptca").glob(".dpa.tmp-*/ds/data/**/*.parquet"))
+            if tmp:
+                break
+            time.sleep(0.2)
+        else:
+            raise AssertionError("the dataset write never started")
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+
+
+def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
+    home, out, datasets = tmp_path / "home", tmp_path / "out", tmp_path / "datasets"
+    monkeypatch.setenv("DAGSTER_HOME", str(home))
+    kw = {"output_root": str(out), "datasets_root": str(datasets)}
+    root = datasets / "maptca" / "dpa"
+
+    first = run_main.run("smoke", ["lh1"], **kw)
+    assert first == {"lh1": ["scene"], "-": ["pa_dataset"]}
+    instance = DagsterInstance.get()
+    assert _check_passed(instance)
+    episodes_1, hash_1 = read_dpa_meta(root)[0]["summary"]["total_episodes"], _content_hash(root)
+
+    # nothing changed: nothing recomputed
+    assert run_main.run("smoke", ["lh1"], **kw) == {"lh1": [], "-": []}
+
+    # a run that would grow the dataset, killed while lerobot writes it: the previous dataset is intact
+    env = {**os.environ, "DAGSTER_HOME": str(home)}
+    args = ["--preset", "smoke", "--partitions", "lh1", "--set", "pa_dataset.rounds=2",
+            "--output-root", str(out), "--datasets-root", str(datasets)]
+    _kill_during_dataset_write(env, args, datasets)
+    assert _content_hash(root) == hash_1
+    assert check_dpa(root, covered_pairs()) == []
+    assert list((datasets / "maptca").glob(".dpa.tmp-*")), "the killed write left its temp folder (expected)"
+
+    # only the episode count changed: pa_dataset is recomputed, the scene is not; the temp folder is cleared
+    third = run_main.run("smoke", ["lh1"], overrides=["pa_dataset.rounds=2"], **kw)
+    assert third == {"lh1": [], "-": ["pa_dataset"]}
+    assert not list((datasets / "maptca").glob(".dpa.*"))
+    meta, _ = read_dpa_meta(root)
+    assert meta["config"]["rounds"] == 2 and meta["summary"]["total_episodes"] > episodes_1
+    assert _check_passed(instance)
+    assert run_main.run("smoke", ["lh1"], overrides=["pa_dataset.rounds=2"], **kw) == {"lh1": [], "-": []}
