@@ -77,7 +77,7 @@ def write_dpa(demos: Iterable[PADemo], root: str | Path, repo_id: str, fps: int,
     root = Path(root).resolve()
     episodes, frames, failures = Counter(), Counter(), Counter()
     rows = []
-    with atomic_dir(root) as tmp, _quiet_lerobot():
+    with atomic_dir(root) as tmp, _quiet_lerobot(), _skip_embedding_without_images():
         # lerobot creates the dataset folder itself and refuses an existing one
         ds = LeRobotDataset.create(repo_id, fps, root=tmp / "ds", features=dpa_features(image_shape),
                                    robot_type=ROBOT_TYPE, use_videos=False)
@@ -128,6 +128,28 @@ def _quiet_lerobot() -> Iterator[None]:
     finally:
         if was_enabled:
             datasets.enable_progress_bars()
+
+
+@contextmanager
+def _skip_embedding_without_images() -> Iterator[None]:
+    """lerobot 0.4.4 runs ``embed_images`` (a per-row ``datasets.map``, ~2 ms a frame) on every saved episode,
+    even when the dataset has no image feature and the map changes nothing; that alone cost more than the
+    simulation of the frames. While writing, it is skipped for episodes without image columns."""
+    import datasets
+    from lerobot.datasets import lerobot_dataset
+
+    original = lerobot_dataset.embed_images
+
+    def embed_images(dataset):
+        if any(isinstance(f, datasets.Image) for f in dataset.features.values()):
+            return original(dataset)
+        return dataset
+
+    lerobot_dataset.embed_images = embed_images
+    try:
+        yield
+    finally:
+        lerobot_dataset.embed_images = original
 
 
 def _add_episode(ds, demo: PADemo, with_images: bool) -> None:
