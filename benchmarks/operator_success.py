@@ -22,8 +22,11 @@ from maptca.sim.tasks import VARIANTS, variant
 from maptca.teleop.scripted import ScriptedOperator, run_pa
 
 
+RECORDING_SCENES = ("lh3_mirror",)
+
+
 def run_variant(name: str, episodes: int, seed0: int = 1000) -> dict:
-    task, objects = variant(name)
+    task, objects = variant(name) if name in VARIANTS else (name, ())
     env = BimanualEnv(EnvConfig(task=task, objects=objects, action_mode="task", track_pa=False))
     wins: dict[str, int] = defaultdict(int)
     full = 0
@@ -76,11 +79,17 @@ def main(argv: list[str] | None = None) -> dict:
               f"({r['seconds']} s)", flush=True)
     results["pull"] = run_pull(n)
     print(f"pull: worst arm {min(results['pull']['pa_success'].values()):.2f}", flush=True)
+    # scenes only the DPA recording uses (not tasks of Table I): reported, not part of min_pa_success
+    recording = {name: run_variant(name, n) for name in RECORDING_SCENES}
+    for name, r in recording.items():
+        print(f"{name} (recording scene): task {r['task_success']:.2f}, worst PA {min(r['pa_success'].values()):.2f}",
+              flush=True)
     seen = [min(r["pa_success"].values()) for v, r in results.items() if not v.endswith("_unseen")]
     unseen = [min(r["pa_success"].values()) for v, r in results.items() if v.endswith("_unseen")]
-    out = {"episodes_per_variant": n, "variants": results,
+    out = {"episodes_per_variant": n, "variants": results, "recording_scenes": recording,
            "min_pa_success": min(seen) if seen else None,
-           "min_pa_success_unseen": min(unseen) if unseen else None}
+           "min_pa_success_unseen": min(unseen) if unseen else None,
+           "min_pa_success_recording_scenes": min(min(r["pa_success"].values()) for r in recording.values())}
     print(json.dumps(out))
     return out
 

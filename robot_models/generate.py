@@ -335,7 +335,8 @@ def _ring(name: str, center, radius: float, wall_h: float, n: int, thick: float,
     return "\n".join(out)
 
 
-TASK_DEFAULT_OBJECTS = {"lh1": ("apple", "orange"), "lh2": ("box", "soap"), "lh3": (), "lh4": ("peach", "pear")}
+TASK_DEFAULT_OBJECTS = {"lh1": ("apple", "orange"), "lh2": ("box", "soap"), "lh3": (), "lh3_mirror": (),
+                        "lh4": ("peach", "pear")}
 OBJECT_START = {"lh1": ((0.22, 0.25), (0.22, -0.25)), "lh2": ((0.22, 0.30), (0.22, -0.30)),
                 "lh4": ((0.24, 0.30), (0.24, -0.30))}
 
@@ -346,6 +347,7 @@ CABINET = dict(pos=(0.45, 0.0), half=(0.1, 0.16), height=0.16, drawer_depth=0.17
 KETTLE = dict(pos=(0.24, -0.22), radius=0.05, half_h=0.055)
 CUP = dict(pos=(0.22, 0.2), radius=0.032, half_h=0.042)
 PERSON = dict(pos=(0.34, 0.34), radius=0.07)
+PERSON_MIRRORED = (0.31, -0.31)
 TRAY = dict(pos=(0.23, 0.0), half=(0.085, 0.12), rim=0.022)
 SERVE = dict(pos=(0.35, 0.0), radius=0.06)
 
@@ -391,33 +393,43 @@ def _lh2() -> str:
     </body>"""
 
 
-def _lh3() -> str:
+POUR_SPOT = (0.24, 0.04)   # where the cup is held while the kettle pours (the mirrored scene: y negated)
+
+
+def _lh3(mirror: bool = False) -> str:
+    """LH#3: the kettle on the right arm's side, the cup on the left's. `mirror` swaps the sides (every y
+    negated, spout and handles included), so that the left arm pours: the DPA needs tilts by either hand."""
     k, cu, p = KETTLE, CUP, PERSON
     r, hh = k["radius"], k["half_h"]
+    s = -1 if mirror else 1
+    # the two UR3s are the same arm turned about, not mirror images: the right one drags the cup less far toward
+    # its outer side at table height, so the mirrored person zone sits 4 cm nearer its base
+    pz = PERSON_MIRRORED if mirror else p["pos"]
     # The cup has a flat stick handle toward +y (the left arm holds it there, leaving the mouth free for the
     # pour; flat so that the grip resists the cup's weight turning it about the handle).
     # The kettle's handle spans the top along y, the spout points +y (toward the cup side): rolling the hand about
     # its own axis (wrist 3) tilts the spout down.
-    return f"""    <body name="kettle" pos="{k['pos'][0]} {k['pos'][1]} {TABLE_TOP + hh + 0.001}">
+    return f"""    <body name="kettle" pos="{k['pos'][0]} {s * k['pos'][1]} {TABLE_TOP + hh + 0.001}">
       <freejoint name="kettle_free"/>
       <geom name="kettle_body" class="object" type="cylinder" size="{r} {hh}" mass="0.35" material="steel"/>
-      <geom name="kettle_spout" class="object" type="capsule" size="0.009" fromto="0 {r - 0.01} 0.0 0 {r + 0.06} {hh + 0.02}" mass="0.02" material="steel"/>
+      <geom name="kettle_spout" class="object" type="capsule" size="0.009" fromto="0 {s * (r - 0.01):g} 0.0 0 {s * (r + 0.06):g} {hh + 0.02}" mass="0.02" material="steel"/>
       <geom name="kettle_post_a" class="object" type="capsule" size="0.007" fromto="0 -0.035 {hh} 0 -0.035 {hh + 0.05}" mass="0.01" rgba="0.1 0.1 0.1 1"/>
       <geom name="kettle_post_b" class="object" type="capsule" size="0.007" fromto="0 0.035 {hh} 0 0.035 {hh + 0.05}" mass="0.01" rgba="0.1 0.1 0.1 1"/>
       <geom name="kettle_handle" class="object" type="capsule" size="0.011" fromto="0 -0.04 {hh + 0.055} 0 0.04 {hh + 0.055}" mass="0.02" rgba="0.1 0.1 0.1 1"/>
       <site name="kettle_handle" pos="0 0 {hh + 0.055}" size="0.006"/>
-      <site name="kettle_spout_tip" pos="0 {r + 0.06} {hh + 0.02}" size="0.006"/>
+      <site name="kettle_spout_tip" pos="0 {s * (r + 0.06):g} {hh + 0.02}" size="0.006"/>
     </body>
-    <body name="cup" pos="{cu['pos'][0]} {cu['pos'][1]} {TABLE_TOP + cu['half_h'] + 0.001}">
+    <body name="cup" pos="{cu['pos'][0]} {s * cu['pos'][1]} {TABLE_TOP + cu['half_h'] + 0.001}">
       <freejoint name="cup_free"/>
       <geom name="cup_geom" class="object" type="cylinder" size="{cu['radius']} {cu['half_h']}" mass="0.25" material="ceramic"/>
-      <geom name="cup_handle" class="object" type="box" size="0.007 0.04 0.016" pos="0 {cu['radius'] + 0.036} {cu['half_h'] - 0.017}" mass="0.01" material="ceramic"/>
+      <geom name="cup_handle" class="object" type="box" size="0.007 0.04 0.016" pos="0 {s * (cu['radius'] + 0.036):g} {cu['half_h'] - 0.017}" mass="0.01" material="ceramic"/>
       <site name="cup_mouth" pos="0 0 {cu['half_h']}" size="0.006"/>
-      <site name="cup_handle" pos="0 {cu['radius'] + 0.055} {cu['half_h'] - 0.017}" size="0.006"/>
+      <site name="cup_handle" pos="0 {s * (cu['radius'] + 0.055):g} {cu['half_h'] - 0.017}" size="0.006"/>
     </body>
-    <body name="person_zone" pos="{p['pos'][0]} {p['pos'][1]} {TABLE_TOP + 0.0005}">
+    <body name="person_zone" pos="{pz[0]} {pz[1]} {TABLE_TOP + 0.0005}">
       <geom name="person_zone" class="zone" size="{p['radius']} 0.0005" rgba="0.2 0.8 0.3 0.5"/>
-    </body>"""
+    </body>
+    <site name="pour_spot" pos="{POUR_SPOT[0]} {s * POUR_SPOT[1]} {TABLE_TOP}" size="0.005" rgba="0 0 0 0"/>"""
 
 
 def _lh4() -> str:
@@ -440,8 +452,9 @@ def _lh4() -> str:
 TASK_TITLES = {"lh1": "Relocate two objects in the bowl.",
                "lh2": "Pick up two objects, relocate them into the drawer, and then push the drawer door.",
                "lh3": "Pick up a kettle and a cup, pour water into the cup, and push it to the person.",
+               "lh3_mirror": "Pick up a kettle and a cup, pour water into the cup, and push it to the person.",
                "lh4": "Relocate two objects in the tray, and push serve."}
-FIXTURES = {"lh1": _lh1, "lh2": _lh2, "lh3": _lh3, "lh4": _lh4}
+FIXTURES = {"lh1": _lh1, "lh2": _lh2, "lh3": _lh3, "lh3_mirror": lambda: _lh3(mirror=True), "lh4": _lh4}
 
 
 def task_scene_xml(task: str) -> str:

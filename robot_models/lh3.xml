@@ -22,5 +22,6 @@
     <body name="person_zone" pos="0.34 0.34 0.7004999999999999">
       <geom name="person_zone" class="zone" size="0.07 0.0005" rgba="0.2 0.8 0.3 0.5"/>
     </body>
+    <site name="pour_spot" pos="0.24 0.04 0.7" size="0.005" rgba="0 0 0 0"/>
   </worldbody>
 </mujoco>

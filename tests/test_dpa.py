@@ -33,9 +33,8 @@ def test_sessions_cover_every_pa_and_arm():
     pairs = covered_pairs()
     assert {p for p, _ in pairs} == set(PRIMITIVE_ACTIONS)
     assert {a for _, a in pairs} == set(ARMS)
-    # every PA except tilt is demonstrated by both arms (see the README: LH#3's layout pours right-handed)
-    assert {p for p in PRIMITIVE_ACTIONS if (p, "left") in pairs and (p, "right") in pairs} \
-        == set(PRIMITIVE_ACTIONS) - {"tilt"}
+    # every PA by both arms (left-handed tilts come from the mirrored LH#3 scene)
+    assert pairs == sorted((p, a) for p in PRIMITIVE_ACTIONS for a in ARMS)
     with pytest.raises(ValueError, match="rounds"):
         recording_jobs(0, seed=0)
 
@@ -152,7 +151,7 @@ def test_integrity_check_names_missing_pa_and_bad_metadata(dpa, tmp_path):
     ep = pq.read_table(root / DPA_EPISODES).to_pylist()
     for r in ep:
         if r["pa"] == "tilt":
-            r["pa"] = "hold"
+            r["pa"] = "hold"   # no tilt left at all
     import pyarrow as pa
     pq.write_table(pa.Table.from_pylist(ep[:-1]), root / DPA_EPISODES)
     problems = check_dpa(root, covered_pairs())

@@ -65,6 +65,7 @@ def recording_sessions() -> tuple[Session, ...]:
         for arm in ARMS:
             sessions.append(Session(f"{task}/{arm}", task, _own_steps(task, arm)))
     sessions.append(Session("lh3/both", "lh3", reference_plan("lh3")))
+    sessions.append(Session("lh3_mirror/both", "lh3_mirror", reference_plan("lh3_mirror")))
     for arm in ARMS:
         sessions.append(Session(f"lh2_pull/{arm}", "lh2", (PAStep(arm, "pull", "drawer"),), drawer_start=0.0))
     return tuple(sessions)

@@ -55,6 +55,20 @@ REFERENCE_PLANS: dict[str, tuple[PAStep, ...]] = {
 }
 
 
+def _mirrored(plan: tuple[PAStep, ...]) -> tuple[PAStep, ...]:
+    """The same plan with the arms swapped (for a scene laid out mirror-image)."""
+    other = {"left": "right", "right": "left"}
+
+    def swap_key(k: str) -> str:
+        arm, rest = k.split("/", 1)
+        return f"{other[arm]}/{rest}"
+
+    return tuple(PAStep(other[s.arm], s.pa, s.body, s.target, tuple(swap_key(k) for k in s.after)) for s in plan)
+
+
+REFERENCE_PLANS["lh3_mirror"] = _mirrored(REFERENCE_PLANS["lh3"])
+
+
 def reference_plan(task: str) -> tuple[PAStep, ...]:
     from maptca.sim.tasks import check_task
 

@@ -8,7 +8,6 @@ import mujoco
 import numpy as np
 
 TARGETS = ("bowl", "drawer", "tray", "serve_zone", "person_zone", "cup", "pour_spot")
-POUR_SPOT = np.array([0.24, 0.04])   # where LH#3's cup is held while the kettle pours (world x, y)
 POUR_HEIGHT = 0.10                   # cup bottom above the table while pouring
 
 
@@ -72,6 +71,9 @@ def region(model: mujoco.MjModel, data: mujoco.MjData, target: str, table_z: flo
     if target == "cup":
         b = body("cup")
         return Region(data.xpos[b].copy(), None, 0.03, 0.0, data.xpos[b][2], data.xpos[b][2] + 0.2)
-    if target == "pour_spot":
-        return Region(np.array([*POUR_SPOT, table_z]), None, 0.055, 0.0, table_z, table_z + 0.4)
+    if target == "pour_spot":   # where the cup is held while the kettle pours: a site of the LH#3 scenes
+        site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "pour_spot")
+        if site < 0:
+            raise ValueError(f"target {target!r} is not in this scene")
+        return Region(data.site_xpos[site].copy(), None, 0.055, 0.0, table_z, table_z + 0.4)
     raise ValueError(f"unknown target {target!r}; valid targets: {list(TARGETS)}")

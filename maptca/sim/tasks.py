@@ -41,9 +41,15 @@ TASKS: dict[str, TaskSpec] = {
                     "household", ("box", "soap"), ("left", "right"), ("cabinet", "drawer")),
     "lh3": TaskSpec("lh3", "Pick up a kettle and a cup, pour water into the cup, and push it to the person.",
                     None, (), (), ("kettle", "cup", "person_zone")),
+    # LH#3 with the sides swapped (the left arm pours, the right holds the cup): not a task of Table I, a scene
+    # for recording left-handed tilts in the DPA
+    "lh3_mirror": TaskSpec("lh3_mirror", "Pick up a kettle and a cup, pour water into the cup, and push it to the person.",
+                           None, (), (), ("kettle", "cup", "person_zone")),
     "lh4": TaskSpec("lh4", "Relocate two objects in the tray, and push serve.", "fruit", ("peach", "pear"),
                     ("left", "right"), ("tray", "serve_zone")),
 }
+
+LH_TASKS = ("lh1", "lh2", "lh3", "lh4")   # the long-horizon tasks of Table I
 
 # The Dagster partitions: each task with its seen objects, and LH#1/LH#2 with held-out objects.
 VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {

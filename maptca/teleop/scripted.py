@@ -24,7 +24,7 @@ from maptca.sim.objects import ObjectSpec, get_object
 from maptca.sim.plans import PAStep, reference_plan
 from maptca.sim.predicates import REST_SPEED
 from maptca.sim.robot import ARMS, HAND_CLOSED, HAND_OPEN, HOME_ARM, check_arm
-from maptca.sim.targets import POUR_HEIGHT, POUR_SPOT
+from maptca.sim.targets import POUR_HEIGHT
 from maptca.sim.task_space import CMD_PER_ARM, MAX_DPOS
 from maptca.teleop.grasp import GraspPlan, plan_grasp, thumb_joints_for
 
@@ -38,6 +38,7 @@ POUR_ROLL = np.deg2rad(70)
 POUR_ROLL_MAX = np.deg2rad(100)   # the most the hand rolls to make up for the kettle turning in the grip
 PULL_HOOK = (-0.085, -0.03)  # grasp site relative to the drawer handle (dx, dz) when hooking it
 PULL_HOOK_CLOSURE = 0.6     # how far the hooking fingers curl (fraction of the power grasp)
+PUSH_TOL = 0.015        # m: a held object slid into a zone is re-aimed until it is this close to the centre
 POUR_TIP_ABOVE = 0.06   # m: the spout tip is servoed this far above the cup's mouth
 # per-arm drop point in shared containers: (dx, dy toward the arm's own side) from the centre, m
 MOVABLE_CONTAINERS = ("drawer", "tray")
@@ -218,7 +219,7 @@ class ScriptedOperator:
         r = self.env.pred.region(step.target)
         if step.target == "pour_spot":
             bottom = self.env.h.table_z + POUR_HEIGHT
-            xy, quat = POUR_SPOT, self.layer.quat[arm].copy()
+            xy, quat = r.centre[:2].copy(), self.layer.quat[arm].copy()
         else:
             bottom = max(r.entry_height + CARRY_CLEARANCE, self._bottom(body))
             xy, quat = self._drop_point(arm, step.target)
@@ -362,8 +363,13 @@ class ScriptedOperator:
         zone = self.env.pred.region(target).centre
         down = self._carry_goal(arm, body, self._pos(body)[:2], self.env.h.table_z + 0.004)
         yield from self._line(arm, down, self.layer.quat[arm], 1.0, speed=0.005)
-        goal = self._carry_goal(arm, body, zone[:2], self.env.h.table_z + 0.002)
-        yield from self._line(arm, goal, self.layer.quat[arm], 1.0, speed=0.006)
+        for _ in range(4):
+            # closed loop: a cup dragged along the table lags in the grip, so re-aim from where it really is
+            goal = self._carry_goal(arm, body, zone[:2], self.env.h.table_z + 0.002)
+            yield from self._line(arm, goal, self.layer.quat[arm], 1.0, speed=0.006)
+            yield from self._wait(arm, 3)
+            if float(np.hypot(*(self._pos(body)[:2] - zone[:2]))) < PUSH_TOL:
+                break
         # the fingers hook around the handle: a gentle let-go would drag the object along, so open in place
         yield from self._let_go(arm, gentle=False)
         yield from self._home(arm)
