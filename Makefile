@@ -20,6 +20,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m benchmarks.sim_throughput --quick
 	$(PY) -m benchmarks.operator_success --quick
+	$(PY) -m benchmarks.dataset_recording --quick
 
 dev: $(STAMP)
 	DAGSTER_HOME=$(CURDIR)/.dagster_home $(VENV)/bin/dagster dev -m pipelines.definitions
