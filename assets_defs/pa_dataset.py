@@ -24,7 +24,8 @@ PA_DATASET_CODE_VERSION = code_version_of(
     "maptca.data.collect", "maptca.data.dpa", "maptca.data.features", "maptca.data.pa_specs", "maptca.data.recorder",
     "maptca.data.sessions", "maptca.viz.rerun_dpa", "maptca.teleop.scripted", "maptca.teleop.grasp",
     "maptca.sim.env", "maptca.sim.predicates", "maptca.sim.task_space", "maptca.sim.ik", "maptca.sim.plans",
-    "maptca.sim.scene", "maptca.sim.objects", "maptca.sim.targets", extra_files=["robot_models/*.xml"])
+    "maptca.sim.scene", "maptca.sim.objects", "maptca.sim.targets", "maptca.sim.geometry", "maptca.sim.handles",
+    "maptca.sim.robot", "maptca.io_utils", extra_files=["robot_models/*.xml"])
 RRD_NAME = "demos.rrd"
 
 

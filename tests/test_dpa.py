@@ -75,6 +75,10 @@ def test_features_and_stats(dpa):
     np.testing.assert_allclose(ds.meta.stats[OBS_STATE]["mean"], state.mean(0), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(ds.meta.stats[OBS_STATE]["min"], state.min(0))
     np.testing.assert_allclose(ds.meta.stats[OBS_STATE]["max"], state.max(0))
+    # stds are exact (float64), also for the nearly constant wrist joints far from zero
+    np.testing.assert_allclose(ds.meta.stats[OBS_STATE]["std"], state.astype(np.float64).std(0), rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(ds.meta.stats[ACTION]["std"], np.concatenate([d.action for d in good]).astype(
+        np.float32).astype(np.float64).std(0), rtol=1e-4, atol=1e-7)
     # object positions are real poses on the table (not padding), quaternions are unit
     env = np.concatenate([d.environment_state for d in good])
     assert (env[:, 2] > 0.69).all()
@@ -197,6 +201,16 @@ def test_camera_stream_round_trip(tmp_path):
     img = ds[3]["observation.images.front"]   # (3, H, W) float in [0, 1]
     assert tuple(img.shape) == (3, 24, 32)
     np.testing.assert_allclose(img.permute(1, 2, 0).numpy() * 255, demo.images[3], atol=1)
+
+
+def test_exact_episode_stats_match_numpy():
+    from maptca.data.dpa import exact_episode_stats
+
+    x = np.random.default_rng(0).normal(3.0, 1e-4, size=(50, 4)).astype(np.float32)
+    st = exact_episode_stats({"a": x, "r": x[:, :1]})
+    np.testing.assert_allclose(st["a"]["std"], x.astype(np.float64).std(0), rtol=1e-9)
+    np.testing.assert_allclose(st["a"]["q50"], np.median(x.astype(np.float64), 0), rtol=1e-12)
+    assert st["a"]["count"].tolist() == [50] and st["r"]["mean"].shape == (1,)
 
 
 def test_pa_specs_and_language():

@@ -77,7 +77,7 @@ def write_dpa(demos: Iterable[PADemo], root: str | Path, repo_id: str, fps: int,
     root = Path(root).resolve()
     episodes, frames, failures = Counter(), Counter(), Counter()
     rows = []
-    with atomic_dir(root) as tmp, _quiet_lerobot(), _skip_embedding_without_images():
+    with atomic_dir(root) as tmp, _quiet_lerobot(), _faster_lerobot_writes():
         # lerobot creates the dataset folder itself and refuses an existing one
         ds = LeRobotDataset.create(repo_id, fps, root=tmp / "ds", features=dpa_features(image_shape),
                                    robot_type=ROBOT_TYPE, use_videos=False)
@@ -131,25 +131,56 @@ def _quiet_lerobot() -> Iterator[None]:
 
 
 @contextmanager
-def _skip_embedding_without_images() -> Iterator[None]:
-    """lerobot 0.4.4 runs ``embed_images`` (a per-row ``datasets.map``, ~2 ms a frame) on every saved episode,
-    even when the dataset has no image feature and the map changes nothing; that alone cost more than the
-    simulation of the frames. While writing, it is skipped for episodes without image columns."""
+def _faster_lerobot_writes() -> Iterator[None]:
+    """Two per-episode costs of lerobot 0.4.4's ``save_episode`` that outweighed simulating the frames:
+
+    - ``embed_images`` runs a per-row ``datasets.map`` (~2 ms a frame) even when the dataset has no image
+      feature and the map changes nothing: skipped for episodes without image columns.
+    - ``compute_episode_stats`` takes quantiles from a Python loop over histograms of every dimension, and the
+      variance as E[x^2] - E[x]^2 in float32 (digits lost for a nearly constant joint far from zero): numeric
+      features get the same statistics (min, max, mean, std, count, q01..q99) computed exactly and vectorised
+      in float64 (`exact_episode_stats`); images keep lerobot's own path.
+    """
     import datasets
     from lerobot.datasets import lerobot_dataset
 
-    original = lerobot_dataset.embed_images
+    original_embed, original_stats = lerobot_dataset.embed_images, lerobot_dataset.compute_episode_stats
 
     def embed_images(dataset):
         if any(isinstance(f, datasets.Image) for f in dataset.features.values()):
-            return original(dataset)
+            return original_embed(dataset)
         return dataset
 
-    lerobot_dataset.embed_images = embed_images
+    def compute_episode_stats(episode_data, features, quantile_list=None):
+        visual = {k: v for k, v in episode_data.items() if features[k]["dtype"] in ("image", "video")}
+        stats = original_stats(visual, features, quantile_list) if visual else {}
+        numeric = {k: v for k, v in episode_data.items() if k not in visual and features[k]["dtype"] != "string"}
+        stats.update(exact_episode_stats(numeric, quantile_list))
+        return stats
+
+    lerobot_dataset.embed_images, lerobot_dataset.compute_episode_stats = embed_images, compute_episode_stats
     try:
         yield
     finally:
-        lerobot_dataset.embed_images = original
+        lerobot_dataset.embed_images, lerobot_dataset.compute_episode_stats = original_embed, original_stats
+
+
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)   # lerobot's default quantiles, stored as q01 .. q99
+
+
+def exact_episode_stats(episode_data: dict[str, np.ndarray], quantile_list=None) -> dict[str, dict[str, np.ndarray]]:
+    """Per numeric feature of one episode: min, max, mean, std, count and quantiles over frames, in float64,
+    shaped as lerobot stores them ((D,) per feature, count (1,))."""
+    quantiles = QUANTILES if quantile_list is None else tuple(quantile_list)
+    out = {}
+    for key, data in episode_data.items():
+        x = np.asarray(data, dtype=np.float64)
+        x2 = x.reshape(len(x), -1)   # (T, D); a 1-d column is one dimension
+        st = {"min": x2.min(0), "max": x2.max(0), "mean": x2.mean(0), "std": x2.std(0), "count": np.array([len(x)])}
+        for q, v in zip(quantiles, np.quantile(x2, quantiles, axis=0)):
+            st[f"q{int(q * 100):02d}"] = v
+        out[key] = st
+    return out
 
 
 def _add_episode(ds, demo: PADemo, with_images: bool) -> None:
