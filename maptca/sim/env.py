@@ -26,6 +26,7 @@ from maptca.sim.predicates import Predicates
 from maptca.sim.robot import NUM_ACTUATORS, home_qpos
 from maptca.sim.scene import compile_scene
 from maptca.sim.task_space import CMD_DIM, TaskSpaceLayer
+from maptca.sim.targets import TARGETS
 from maptca.sim.tasks import TASKS, check_task
 
 DRAWER_START = 0.20   # LH#2 starts with the drawer open (m of travel; full-extension slides)
@@ -243,13 +244,18 @@ class BimanualEnv(gym.Env):
             bid = self.h.body_id[b]
             entry = {"body": b, "name": slot_names.get(b, b), "position": d.xpos[bid].round(4).tolist(),
                      "quaternion": d.xquat[bid].round(4).tolist()}
+            if b == "drawer":
+                entry["opening"] = round(float(d.qpos[self.h.drawer_qpos]), 4)   # m of slide travel
             if b in slot_names:
                 o = get_object(slot_names[b])
                 entry.update(kind=o.kind, shape=o.shape, half_extents=list(o.half_extents), mass=o.mass)
             objects.append(entry)
         targets = {}
-        for t in sorted({s.target for s in self.plan if s.target}):
-            r = self.pred.region(t)
+        for t in TARGETS:   # every target region this scene has (not only those of the reference plan)
+            try:
+                r = self.pred.region(t)
+            except ValueError:
+                continue
             targets[t] = {"centre": r.centre.round(4).tolist(), "radius": r.radius,
                           "half_extents": r.half, "floor": r.floor, "top": r.top}
         return {"task": self.config.task, "request": self.spec_task.request, "objects": objects,
