@@ -86,7 +86,10 @@ class BimanualEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, config: EnvConfig | None = None, reward_fn: RewardFn | None = None, **overrides):
+    def __init__(self, config: EnvConfig | None = None, reward_fn: RewardFn | None = None,
+                 plan: tuple[PAStep, ...] | None = None, **overrides):
+        """`plan`: the PA steps that ``info`` tracks and that end the episode when all are done (default: the
+        task's reference plan; a planner's plan for policies trained on it)."""
         config = replace(config or EnvConfig(), **overrides) if overrides else (config or EnvConfig())
         self.config = config
         self.spec_task = TASKS[config.task]
@@ -101,7 +104,7 @@ class BimanualEnv(gym.Env):
                                  f"got {config.drawer_start}")
         self.pred = Predicates(self.model, self.data, self.h)
         self.layer = TaskSpaceLayer(self.model)
-        self.plan: tuple[PAStep, ...] = reference_plan(config.task)
+        self.plan: tuple[PAStep, ...] = tuple(plan) if plan is not None else reference_plan(config.task)
         self._waits_for: dict[str, tuple[str, ...]] = {}   # step key -> keys that must be done first
         last: dict[str, str] = {}
         for s in self.plan:
