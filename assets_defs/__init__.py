@@ -7,10 +7,13 @@ from __future__ import annotations
 
 from assets_defs.pa_dataset import pa_dataset, pa_dataset_integrity
 from assets_defs.partitions import variant_partitions
+from assets_defs.planner import lh_plan, lh_plan_valid, r_llm, r_llm_rises
+from assets_defs.rag import d_rag
 from assets_defs.resources import Storage
 from assets_defs.scene import scene
 
-ALL_ASSETS = [scene, pa_dataset]
-ALL_CHECKS = [pa_dataset_integrity]
+ALL_ASSETS = [scene, pa_dataset, d_rag, lh_plan, r_llm]
+ALL_CHECKS = [pa_dataset_integrity, lh_plan_valid, r_llm_rises]
 
-__all__ = ["ALL_ASSETS", "ALL_CHECKS", "Storage", "pa_dataset", "pa_dataset_integrity", "scene", "variant_partitions"]
+__all__ = ["ALL_ASSETS", "ALL_CHECKS", "Storage", "d_rag", "lh_plan", "lh_plan_valid", "pa_dataset",
+           "pa_dataset_integrity", "r_llm", "r_llm_rises", "scene", "variant_partitions"]

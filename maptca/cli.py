@@ -3,6 +3,8 @@
     maptca teleop --task lh1 --pa grasp --arm right [--objects apple,orange] [--seed 0]
                   [--device keyboard|scripted] [--body obj_b] [--target bowl] [--out episode.npz]
     maptca sim-info --task lh1
+    maptca plan "put both fruits in the bowl" --task lh1 [--objects apple,orange] [--backend composer|openai|ollama]
+                [--base-url URL] [--model NAME] [--d-rag outputs/d_rag] [--dpa datasets/maptca/dpa] [--json]
 """
 
 from __future__ import annotations
@@ -98,6 +100,52 @@ def cmd_sim_info(args, parser) -> int:
     return 0
 
 
+def cmd_plan(args, parser) -> int:
+    from maptca.planner.backends import BackendConfig, BackendError
+    from maptca.planner.planner import PlanningError, plan_request
+    from maptca.planner.schedule import finish_times
+    from maptca.rag.database import RagIndex, build_entries
+    from maptca.rag.embedder import Embedder
+
+    try:
+        backend = BackendConfig(name=args.backend, base_url=args.base_url, model=args.model,
+                                cache_dir=args.cache_dir)
+        objects = _parse_objects(args.objects or "")
+        embedder = Embedder()
+        if Path(args.d_rag, "keys.parquet").exists():
+            index = RagIndex.load(args.d_rag)
+        elif Path(args.dpa, "meta", "dpa.json").exists():
+            index = RagIndex.build(build_entries(args.dpa), embedder)
+        else:
+            parser.error(f"no D_RAG at {args.d_rag!r} and no DPA at {args.dpa!r}: run `make run` first")
+        result = plan_request(args.request, args.task, objects, index, embedder, backend, args.max_attempts)
+    except ValueError as e:
+        parser.error(str(e))
+    except (PlanningError, BackendError) as e:
+        print(f"maptca plan: {e}", file=sys.stderr)
+        for i, a in enumerate(getattr(e, "attempts", []), start=1):
+            for err in a["errors"]:
+                print(f"  reply {i}: {err}", file=sys.stderr)
+        return 2
+    reply = result.reply
+    if args.json:
+        print(reply.model_dump_json(indent=1))
+        return 0
+    ends = finish_times(reply.steps)
+    print(f"plan by {result.backend} for {args.request!r} on {args.task} ({len(result.attempts)} repl"
+          f"{'y' if len(result.attempts) == 1 else 'ies'}, valid):")
+    for clause, hits in result.request.retrieved:
+        print(f"  retrieved for {clause!r}: " + ", ".join(f"{h.pa} {h.score:.2f}" for h in hits))
+    for arm in ARMS:
+        print(f"  {arm}:")
+        for s in [s for s in reply.steps if s.arm == arm]:
+            wait = f"  (waits for {', '.join(s.after)})" if s.after else ""
+            print(f"    {ends[s.id] - s.duration_s:5.1f}-{ends[s.id]:5.1f} s  {s.pa:8s} {s.object}"
+                  f"{' -> ' + s.target if s.target else ''}{wait}")
+    print(f"  coordination: {reply.coordination}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="maptca", description="MAP-TCA reference implementation")
     sub = p.add_subparsers(dest="command", required=True)
@@ -121,6 +169,20 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("sim-info", help="print the scene's sizes and its descriptor Env_d as JSON")
     scene_args(s)
     s.set_defaults(func=cmd_sim_info, parser=s)
+
+    pl = sub.add_parser("plan", help="plan a request on a task scene and print the validated plan or the errors")
+    pl.add_argument("request", help='the human request, e.g. "put both fruits in the bowl"')
+    pl.add_argument("--task", required=True, choices=sorted(TASKS), help="the scene to plan on")
+    pl.add_argument("--objects", default=None, help="comma-separated catalogue objects for the slots")
+    pl.add_argument("--backend", default="composer", help="composer (offline), openai or ollama")
+    pl.add_argument("--base-url", default=None, help="LLM server root (env MAPTCA_LLM_BASE_URL)")
+    pl.add_argument("--model", default=None, help="LLM model name (env MAPTCA_LLM_MODEL)")
+    pl.add_argument("--max-attempts", type=int, default=3)
+    pl.add_argument("--d-rag", default="outputs/d_rag", help="the D_RAG folder (the d_rag asset's output)")
+    pl.add_argument("--dpa", default="datasets/maptca/dpa", help="DPA to build D_RAG from when there is none")
+    pl.add_argument("--cache-dir", default="outputs/planner_cache", help="LLM reply cache")
+    pl.add_argument("--json", action="store_true", help="print the reply as JSON")
+    pl.set_defaults(func=cmd_plan, parser=pl)
     return p
 
 
