@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from maptca.data.collect import collect_demos, recording_jobs
+from maptca.data.collect import recording_jobs
 from maptca.data.dpa import DPA_EPISODES, load_dpa, read_dpa_meta, write_dpa
 from maptca.data.features import ACTION, ACTION_TASK_SPACE, DONE, OBS_ENV_STATE, OBS_STATE, REWARD, dpa_features
 from maptca.data.integrity import check_dpa
@@ -21,12 +21,8 @@ from maptca.sim.tasks import PRIMITIVE_ACTIONS
 
 
 @pytest.fixture(scope="module")
-def dpa(tmp_path_factory):
-    """One recording round (every session once), written with the asset's code; the demos kept for comparison."""
-    root = tmp_path_factory.mktemp("dpa") / "maptca" / "dpa"
-    demos = list(collect_demos(recording_jobs(1, seed=3), workers=2, progress=False))
-    summary = write_dpa(iter(demos), root, "maptca/dpa", fps=25, config={"rounds": 1})
-    return root, demos, summary
+def dpa(smoke_dpa):
+    return smoke_dpa
 
 
 def test_sessions_cover_every_pa_and_arm():

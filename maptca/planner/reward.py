@@ -9,7 +9,7 @@ is executed: the spec only fills in numbers of these fixed terms.
   (a world point, or a point moving with a body);
 - R_align_i = w_align * (1 - |tilt(R_obj) - tilt_g| / pi), tilt = angle of the object's z axis from vertical;
 - P_pen = collision * (robot contacts with the table, or of arm links with anything) + joint_limit * (joints
-  within 5% of a range end).
+  within 5% of a range end; arm joints: the open hand rests against its finger stops by design).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import numpy as np
 from maptca.planner.schema import PlannerReply, RewardTerm
 from maptca.sim.geometry import tilt_of
 from maptca.sim.plans import PAStep
+from maptca.sim.robot import ARM_JOINTS
 
 LIMIT_MARGIN = 0.05   # fraction of a joint's range counted as "at the limit"
 
@@ -73,8 +74,9 @@ class RewardLLM:
         hand_parts = ("palm", "ff", "mf", "rf", "th", "hand")
         self.robot_geoms = {g for g, b in enumerate(bodies) if b.startswith(("left_", "right_"))}
         self.arm_geoms = {g for g in self.robot_geoms if not any(p in bodies[g] for p in hand_parts)}
-        jnt = [j for j in range(model.njnt) if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or "").startswith(
-            ("left_", "right_")) and model.jnt_limited[j]]
+        # arm joints only: the open hand rests against its finger stops by design
+        jnt = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"{arm}_{j}") for arm in ("left", "right")
+               for j in ARM_JOINTS]
         self.jnt_qadr = model.jnt_qposadr[jnt]
         lo, hi = model.jnt_range[jnt, 0], model.jnt_range[jnt, 1]
         self.jnt_lo, self.jnt_hi = lo + LIMIT_MARGIN * (hi - lo), hi - LIMIT_MARGIN * (hi - lo)

@@ -28,6 +28,9 @@ NEEDS_HELD = ("lift", "move", "release", "hold", "tilt")
 CONTAINERS = ("bowl", "drawer", "tray")
 HEADINGS = np.deg2rad([0, -30, 30, -60, 60, -90, 90])   # hand headings tried around the base-to-goal bearing
 WORKSPACE = ((-0.5, 1.0), (-0.8, 0.8), (0.6, 1.4))       # x, y, z bounds of any goal, m
+# horizontal reach from an arm's base for table-level work (robot_models/README.md: palm down the UR3 covers
+# 0.33-0.55 m; IK alone also "reaches" farther points with the arm stretched flat and the hand tipped over)
+REACH_MAX = 0.60
 
 
 def parse_reply(text: str) -> tuple[PlannerReply | None, list[str]]:
@@ -50,6 +53,8 @@ class Reachability:
 
     def reachable(self, arm: str, pos: np.ndarray) -> bool:
         ik = self.ik[arm]
+        if float(np.hypot(pos[0] - ik.base_p[0], pos[1] - ik.base_p[1])) > REACH_MAX:
+            return False
         bearing = float(np.arctan2(pos[1] - ik.base_p[1], pos[0] - ik.base_p[0]))
         q0 = np.asarray(HOME_ARM[arm], dtype=float)
         return any(ik.solve(q0, pos, palm_down_quat(bearing + h)) is not None for h in HEADINGS)
@@ -85,9 +90,14 @@ def validate_reply(reply: PlannerReply, env_d: dict, reach: Reachability | None,
     errors += _order_errors(reply, starts, ends)
     errors += _reward_errors(reply, bodies)
     if reach is not None:
-        for s in reply.steps:
+        # where each body will be when a step starts: a move / release / push puts it at its target
+        placed: dict[str, list[float]] = {}
+        for s in sorted(reply.steps, key=lambda s: (starts[s.id], ends[s.id])):
             goal = goal_for(s, env_d)
-            pos = np.array(goal.position) + (np.array(_pos(env_d, goal.body)) if goal.frame == "body" else 0.0)
+            body_pos = placed.get(goal.body) or (_pos(env_d, goal.body) if goal.frame == "body" else None)
+            pos = np.array(goal.position) + (np.array(body_pos) if goal.frame == "body" else 0.0)
+            if s.pa in ("move", "release", "push") and s.target in env_d["targets"]:
+                placed[s.object] = env_d["targets"][s.target]["centre"]
             if not reach.reachable(s.arm, pos):
                 errors.append(f"step {s.id}: the {s.arm} arm cannot reach {np.round(pos, 3).tolist()} "
                               f"({s.pa} {s.object}{' -> ' + s.target if s.target else ''})")
