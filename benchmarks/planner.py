@@ -1,0 +1,110 @@
+"""Planner benchmark: Bi-RAG retrieval, plan validity per backend, and how executable the validated plans are.
+
+- ``retrieval_top1``: eq. (1) on the paraphrased requests of ``benchmarks/data/retrieval_requests.json``.
+- ``plan_valid_rate``: per backend it could run, the fraction of (partition, randomised scene) cases whose
+  first reply already passes validation (the repair loop is off here: this measures the backend itself).
+  ``composer`` always runs; ``openai`` / ``ollama`` run when ``MAPTCA_LLM_BASE_URL`` points at a server.
+- ``plan_execution_success`` per partition: the validated composer plan executed by the scripted operator on
+  randomised scenes, fraction with every PA meeting its success predicate.
+- ``demo_success``: null. LH_demo synthesis from retargeted DPA episodes is not built yet (see the README).
+
+    python -m benchmarks.planner [--quick] [--dpa datasets/maptca/dpa] [--scenes 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from maptca.data.collect import collect_demos, recording_jobs
+from maptca.data.dpa import write_dpa
+from maptca.planner.backends import Backend, BackendConfig, BackendError
+from maptca.planner.planner import PlanningError, plan
+from maptca.planner.request import build_request
+from maptca.planner.sanity import reward_along_execution
+from maptca.planner.validate import Reachability
+from maptca.rag.database import RagIndex, build_entries
+from maptca.rag.embedder import Embedder
+from maptca.sim.env import BimanualEnv, EnvConfig
+from maptca.sim.tasks import TASKS, VARIANTS, variant
+
+REQUESTS = Path(__file__).resolve().parent / "data" / "retrieval_requests.json"
+TARGETS = {"retrieval_top1": 0.95, "plan_valid_rate.composer": 1.0}
+
+
+def _index(dpa: str | None, embedder: Embedder) -> RagIndex:
+    if dpa and Path(dpa, "meta", "dpa.json").exists():
+        return RagIndex.build(build_entries(dpa), embedder)
+    root = Path(tempfile.mkdtemp()) / "dpa"
+    print(f"[planner] no DPA at {dpa}: recording one round into {root}", flush=True)
+    write_dpa(collect_demos(recording_jobs(1, seed=0), workers=2, progress=False), root, "bench/dpa", fps=25)
+    return RagIndex.build(build_entries(root), embedder)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="2 scenes per partition (< 60 s with a DPA on disk)")
+    ap.add_argument("--dpa", default="datasets/maptca/dpa")
+    ap.add_argument("--scenes", type=int, default=None, help="randomised scenes per partition (default 10)")
+    args = ap.parse_args(argv)
+    n_scenes = args.scenes or (2 if args.quick else 10)
+    t0 = time.perf_counter()
+    embedder = Embedder()
+    index = _index(args.dpa, embedder)
+
+    reqs = json.loads(REQUESTS.read_text())["requests"]
+    misses = []
+    for r in reqs:
+        got = index.search(embedder, r["text"], k=1)[0].pa
+        if got != r["pa"]:
+            misses.append({"text": r["text"], "want": r["pa"], "got": got})
+    top1 = 1 - len(misses) / len(reqs)
+    print(f"[planner] retrieval_top1 {top1:.3f} on {len(reqs)} requests; misses: {misses}", flush=True)
+
+    backends = [BackendConfig()]
+    if os.environ.get("MAPTCA_LLM_BASE_URL"):
+        backends += [BackendConfig(name=n, cache_dir=str(Path("outputs") / "planner_cache")) for n in ("openai", "ollama")]
+    valid: dict[str, float | str] = {}
+    execution: dict[str, float] = {}
+    for cfg in backends:
+        backend, ok, total = Backend(cfg), 0, 0
+        try:
+            for partition in VARIANTS:
+                task, objects = variant(partition)
+                env = BimanualEnv(EnvConfig(task=task, objects=objects))
+                wins = 0
+                for seed in range(n_scenes):
+                    env.reset(seed=seed)
+                    req = build_request(TASKS[task].request, env.scene_descriptor(), index, embedder)
+                    total += 1
+                    try:
+                        result = plan(req, backend, Reachability(env.model), max_attempts=1)
+                    except PlanningError:
+                        continue
+                    ok += 1
+                    if cfg.name == "composer":
+                        wins += int(reward_along_execution(task, objects, result.reply, seed=seed)["success"])
+                if cfg.name == "composer":
+                    execution[partition] = round(wins / n_scenes, 3)
+                env.close()
+            valid[cfg.name] = round(ok / total, 4)
+        except BackendError as e:
+            valid[cfg.name] = f"not run: {e}"
+        print(f"[planner] {cfg.name}: plan_valid_rate {valid[cfg.name]}", flush=True)
+    out = {"retrieval_top1": round(top1, 4), "retrieval_requests": len(reqs), "retrieval_misses": misses,
+           "plan_valid_rate": valid, "plan_execution_success": execution, "scenes_per_partition": n_scenes,
+           "demo_success": None, "demo_success_note": "LH_demo synthesis is not built yet",
+           "seconds": round(time.perf_counter() - t0, 1), "targets": TARGETS}
+    out["targets_met"] = {"retrieval_top1": top1 >= TARGETS["retrieval_top1"],
+                          "plan_valid_rate.composer": valid.get("composer") == 1.0}
+    print(json.dumps(out), flush=True)
+    return out
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
