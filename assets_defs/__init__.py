@@ -5,6 +5,7 @@ Imports go one way: ``pipelines -> assets_defs -> maptca``; nothing in ``maptca`
 
 from __future__ import annotations
 
+from assets_defs.lh_demo import lh_demo, lh_demo_sound, lh_demo_success_rate
 from assets_defs.pa_dataset import pa_dataset, pa_dataset_integrity
 from assets_defs.partitions import variant_partitions
 from assets_defs.planner import lh_plan, lh_plan_valid, r_llm, r_llm_rises
@@ -12,8 +13,8 @@ from assets_defs.rag import d_rag
 from assets_defs.resources import Storage
 from assets_defs.scene import scene
 
-ALL_ASSETS = [scene, pa_dataset, d_rag, lh_plan, r_llm]
-ALL_CHECKS = [pa_dataset_integrity, lh_plan_valid, r_llm_rises]
+ALL_ASSETS = [scene, pa_dataset, d_rag, lh_plan, r_llm, lh_demo]
+ALL_CHECKS = [pa_dataset_integrity, lh_plan_valid, r_llm_rises, lh_demo_sound, lh_demo_success_rate]
 
-__all__ = ["ALL_ASSETS", "ALL_CHECKS", "Storage", "d_rag", "lh_plan", "lh_plan_valid", "pa_dataset",
+__all__ = ["ALL_ASSETS", "ALL_CHECKS", "Storage", "d_rag", "lh_demo", "lh_demo_sound", "lh_demo_success_rate", "lh_plan", "lh_plan_valid", "pa_dataset",
            "pa_dataset_integrity", "r_llm", "r_llm_rises", "scene", "variant_partitions"]

@@ -77,7 +77,7 @@ def write_dpa(demos: Iterable[PADemo], root: str | Path, repo_id: str, fps: int,
     root = Path(root).resolve()
     episodes, frames, failures = Counter(), Counter(), Counter()
     rows = []
-    with atomic_dir(root) as tmp, _quiet_lerobot(), _faster_lerobot_writes():
+    with atomic_dir(root) as tmp, quiet_lerobot(), faster_lerobot_writes():
         # lerobot creates the dataset folder itself and refuses an existing one
         ds = LeRobotDataset.create(repo_id, fps, root=tmp / "ds", features=dpa_features(image_shape),
                                    robot_type=ROBOT_TYPE, use_videos=False)
@@ -112,7 +112,7 @@ def write_dpa(demos: Iterable[PADemo], root: str | Path, repo_id: str, fps: int,
 
 
 @contextmanager
-def _quiet_lerobot() -> Iterator[None]:
+def quiet_lerobot() -> Iterator[None]:
     """Silences what lerobot prints per episode (a datasets progress bar, two harmless conversion warnings): the
     recording shows its own progress."""
     import datasets
@@ -131,7 +131,7 @@ def _quiet_lerobot() -> Iterator[None]:
 
 
 @contextmanager
-def _faster_lerobot_writes() -> Iterator[None]:
+def faster_lerobot_writes() -> Iterator[None]:
     """Two per-episode costs of lerobot 0.4.4's ``save_episode`` that outweighed simulating the frames:
 
     - ``embed_images`` runs a per-row ``datasets.map`` (~2 ms a frame) even when the dataset has no image

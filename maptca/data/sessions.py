@@ -9,7 +9,7 @@ Every primitive action of Table I comes out for each arm:
 
 | session | steps | PAs |
 |---|---|---|
-| lh1, lh2, lh4 per arm | grasp, lift, move, release a seen object (lh2 right: then push the drawer shut; lh4 left: then push the tray) | grasp lift move release push |
+| lh1, lh2, lh4 per arm | grasp, lift, move, release a seen object (lh2: then push the drawer shut; lh4: then push the tray to the serving zone) | grasp lift move release push |
 | lh3 both arms | the whole pour | grasp lift move hold push (left, cup); grasp lift tilt hold (right, kettle) |
 | lh3_mirror both arms | the pour with the sides swapped | tilt hold (left, kettle); grasp lift move hold push (right, cup) |
 | lh2 pull per arm | pull the closed drawer open | pull |
@@ -63,7 +63,12 @@ def recording_sessions() -> tuple[Session, ...]:
     sessions = []
     for task in ("lh1", "lh2", "lh4"):
         for arm in ARMS:
-            sessions.append(Session(f"{task}/{arm}", task, _own_steps(task, arm)))
+            steps = _own_steps(task, arm)
+            if task in ("lh2", "lh4") and not any(s.pa == "push" for s in steps):
+                # the reference plans push with one arm only; the DPA demonstrates pushing with both
+                push = next(s for s in reference_plan(task) if s.pa == "push")
+                steps += (PAStep(arm, "push", push.body, push.target),)
+            sessions.append(Session(f"{task}/{arm}", task, steps))
     sessions.append(Session("lh3/both", "lh3", reference_plan("lh3")))
     sessions.append(Session("lh3_mirror/both", "lh3_mirror", reference_plan("lh3_mirror")))
     for arm in ARMS:

@@ -111,12 +111,13 @@ class ScriptedOperator:
             c[6] = closure
         obs_before = self._last_obs
         extras = self.frame_extras() if self.frame_extras is not None and self.episode is not None else {}
-        obs, _, _, _, info = self.env.step(cmd)
+        obs, reward, _, _, info = self.env.step(cmd)
         self._last_obs = obs
         if self.episode is not None:
             self.episode.frames.append({
                 "state": obs_before["state"], "environment_state": obs_before["environment_state"],
                 "action": self.layer.joints.copy(), "command": cmd, "pa_success": info.get("pa_success", {}),
+                "reward": reward, "reward_terms": info.get("reward_terms", {}),
                 **extras,
             })
 
@@ -163,11 +164,22 @@ class ScriptedOperator:
             return plan_grasp(bar, site, yaw, base, arm, surface)
         return plan_grasp(self._spec(body), env.data.xpos[bid].copy(), yaw, base, arm, env.h.table_z)
 
-    def _skill_grasp(self, step: PAStep) -> Iterator[Target]:
-        arm = step.arm
-        plan = self._grasp_plan(arm, step.body)
+    def grasp_preset(self, arm: str, body: str) -> GraspPlan:
+        """Plans the grasp of `body` and sets the hand's closure synergy for it (the device's per-object preset)."""
+        plan = self._grasp_plan(arm, body)
         self.layer.set_synergy(arm, PRE_SYNERGY, np.stack([HAND_OPEN, plan.hand_pre, plan.hand_fingers,
                                                            plan.hand_closed]))
+        return plan
+
+    def hook_preset(self, arm: str) -> None:
+        """The pull preset: the fingers curl part-way into a hook, the thumb tucked under the palm."""
+        hook = np.stack([HAND_OPEN, HAND_OPEN + PULL_HOOK_CLOSURE * (HAND_CLOSED - HAND_OPEN)])
+        hook[:, 12:] = thumb_joints_for(-0.035, -0.03, arm)   # thumb tucked under the palm, out of the way
+        self.layer.set_synergy(arm, np.array([0.0, 1.0]), hook)
+
+    def _skill_grasp(self, step: PAStep) -> Iterator[Target]:
+        arm = step.arm
+        plan = self.grasp_preset(arm, step.body)
         above = plan.site_pos + np.array([0, 0, 0.08])
         yield from self._line(arm, above, plan.quat, (0.0, 1 / 3))
         yield from self._line(arm, plan.site_pos, plan.quat, 1 / 3, speed=0.006)
@@ -378,9 +390,7 @@ class ScriptedOperator:
     def _skill_pull(self, step: PAStep) -> Iterator[Target]:
         env = self.env
         arm = step.arm
-        hook = np.stack([HAND_OPEN, HAND_OPEN + PULL_HOOK_CLOSURE * (HAND_CLOSED - HAND_OPEN)])
-        hook[:, 12:] = thumb_joints_for(-0.035, -0.03, arm)   # thumb tucked under the palm, out of the way
-        self.layer.set_synergy(arm, np.array([0.0, 1.0]), hook)
+        self.hook_preset(arm)
         handle = env.data.site_xpos[env.h.site_id["drawer_handle"]].copy()
         quat = palm_down_quat(0.0)
         # the fingers reach over the bar and curl down behind it, then the hand draws back

@@ -1,0 +1,112 @@
+"""The ``lh_demo`` asset: whole-task demos synthesised from retargeted DPA episodes for each variant's plan."""
+
+# No `from __future__ import annotations` here: Dagster checks the `context` annotation at definition time.
+import json
+from pathlib import Path
+
+import numpy as np
+from dagster import (AssetCheckExecutionContext, AssetCheckResult, AssetCheckSeverity, AssetExecutionContext, Config,
+                     MaterializeResult, MetadataValue, asset, asset_check)
+from pydantic import Field
+
+from assets_defs.code_version import code_version_of
+from assets_defs.pa_dataset import pa_dataset
+from assets_defs.partitions import variant_partitions
+from assets_defs.planner import _load_reply, lh_plan, r_llm
+from assets_defs.rag import latest_path
+from assets_defs.resources import Storage
+from maptca.planner.demo import DPASource, synthesize
+from maptca.planner.lh_demo_io import LH_META, write_lh_demos
+from maptca.planner.planner import planning_scene
+from maptca.sim.tasks import TASKS, variant
+
+LH_DEMO_CODE_VERSION = code_version_of("maptca.planner.demo", "maptca.planner.lh_demo_io", "maptca.planner.reward",
+                                       "maptca.teleop.scripted", "maptca.sim.env")
+SUCCESS_TARGET = 0.9
+
+
+class LHDemoConfig(Config):
+    """How many demos to keep, and how many tries that may take."""
+
+    demos: int = Field(default=4, ge=1, description="successful LH demos to keep per variant")
+    max_tries: int = Field(default=16, ge=1, description="synthesis attempts per variant (randomised scenes)")
+    seed: int = Field(default=0, description="seed of the first attempt's scene")
+
+
+@asset(partitions_def=variant_partitions, code_version=LH_DEMO_CODE_VERSION, group_name="planner",
+       kinds={"lerobot"}, deps=[lh_plan, r_llm, pa_dataset])
+def lh_demo(context: AssetExecutionContext, config: LHDemoConfig, storage: Storage) -> MaterializeResult:
+    """LH_demo: whole-task (s_t, a_t) demos with R_LLM per step, synthesised from retargeted DPA episodes."""
+    partition = context.partition_key
+    task, objects = variant(partition)
+    reply = _load_reply(str(storage.path("planner", partition)))
+    source = DPASource.load(latest_path(context, pa_dataset.key))
+    demos = []
+    for k in range(config.max_tries):
+        d = synthesize(task, objects, reply, source, seed=config.seed + k)
+        demos.append(d)
+        context.log.info(f"demo {k + 1}: success={d.success}, {len(d.reward)} frames")
+        if sum(x.success for x in demos) >= config.demos:
+            break
+    wins = sum(d.success for d in demos)
+    env = planning_scene(task, objects)
+    bodies = list(env.h.task_bodies)
+    env.close()
+    root = storage.dataset_path(f"maptca/lh_demo_{partition}")
+    rate = wins / len(demos)
+    write_lh_demos(demos, root, f"maptca/lh_demo_{partition}", fps=25, request=TASKS[task].request, bodies=bodies,
+                   meta={"task": task, "objects": list(objects), "success_rate": rate, "tries": len(demos)})
+    kept = [d for d in demos if d.success]
+    return MaterializeResult(metadata={
+        "path": MetadataValue.path(str(root)), "demos": len(kept), "tries": len(demos),
+        "demo_success": round(rate, 3), "frames": int(sum(len(d.reward) for d in kept)),
+        "reward_first_last": MetadataValue.json([[round(float(d.reward[0]), 3), round(float(d.reward[-1]), 3)]
+                                                 for d in kept]),
+        "failed_pas": MetadataValue.json([[k for k, v in d.pa_results.items() if not v] for d in demos if not d.success]),
+    })
+
+
+@asset_check(asset=lh_demo, blocking=True,
+             description="loads with lerobot; every kept demo met all its PAs' success conditions and R_LLM rose")
+def lh_demo_sound(context: AssetCheckExecutionContext, storage: Storage) -> AssetCheckResult:
+    partition = (context.run.tags or {}).get("dagster/partition")
+    root = storage.dataset_path(f"maptca/lh_demo_{partition}")
+    problems = []
+    try:
+        ds = load_dpa_like(root)
+        meta = json.loads((Path(root) / LH_META).read_text())
+    except Exception as e:  # noqa: BLE001 - any failure to load is the finding
+        return AssetCheckResult(passed=False, severity=AssetCheckSeverity.ERROR,
+                                metadata={"problems": f"does not load: {type(e).__name__}: {e}"})
+    kept = [d for d in meta["demos"] if d["success"]]
+    if ds.num_episodes != len(kept):
+        problems.append(f"{ds.num_episodes} episodes on disk, {len(kept)} successful demos in the metadata")
+    data = ds.hf_dataset.with_format("numpy")
+    ep, r = np.asarray(data["episode_index"]).reshape(-1), np.stack(data["next.reward"]).reshape(-1)
+    for e in np.unique(ep):
+        x = r[ep == e]
+        tenth = max(1, len(x) // 10)
+        if not x[-tenth:].mean() > x[:tenth].mean():
+            problems.append(f"episode {int(e)}: R_LLM does not rise ({x[:tenth].mean():.2f} -> {x[-tenth:].mean():.2f})")
+    return AssetCheckResult(passed=not problems, severity=AssetCheckSeverity.ERROR,
+                            metadata={"problems": MetadataValue.md("\n".join(f"- {p}" for p in problems) or "none"),
+                                      "episodes": ds.num_episodes})
+
+
+@asset_check(asset=lh_demo, blocking=False, description=f"demo success rate >= {SUCCESS_TARGET}")
+def lh_demo_success_rate(context: AssetCheckExecutionContext, storage: Storage) -> AssetCheckResult:
+    partition = (context.run.tags or {}).get("dagster/partition")
+    meta = json.loads((storage.dataset_path(f"maptca/lh_demo_{partition}") / LH_META).read_text())
+    rate = float(meta["success_rate"])
+    return AssetCheckResult(passed=rate >= SUCCESS_TARGET, severity=AssetCheckSeverity.WARN,
+                            metadata={"demo_success": rate, "tries": meta["tries"]})
+
+
+def load_dpa_like(root):
+    """A LeRobot dataset at `root` (offline), whatever its repo id."""
+    from maptca.torch_compat import ensure_torchvision_importable
+
+    ensure_torchvision_importable()
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset(f"maptca/{Path(root).name}", root=Path(root))

@@ -1,0 +1,209 @@
+"""LH_demo: whole-task demonstrations synthesised from the DPA for a validated plan.
+
+For each planned PA a demonstration of the same PA and arm is retrieved from the DPA (preferring the same
+object, then the same target, then the same kind), *retargeted* to this scene, and executed in simulation:
+
+- the demo's hand pose at its first frame is expressed relative to its reference (the PA's object for grasp,
+  lift, hold, pull, push; its target for move, release and tilt) and re-anchored on the same reference here
+  (turned by the reference's yaw change where the shape has a heading), and the hand goes there first;
+- then the demo's own task-space command deltas of that arm are replayed (turned the same way), closure
+  included, with the hand preset the device uses for that PA and object (grasp synergy, pull hook).
+
+Both arms run their steps concurrently with the plan's waits (the scripted operator's scheduler). Every frame
+stores (s_t, a_t), R_LLM and its R_dist terms, and which plan step each arm is performing. A demo is kept
+only if every executed PA met its success predicate (R_LLM's success conditions).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import mujoco
+import numpy as np
+
+from maptca.data.dpa import load_dpa, read_dpa_meta
+from maptca.data.features import ACTION_TASK_SPACE, OBS_ENV_STATE, OBS_STATE
+from maptca.planner.reward import RewardLLM, to_pa_steps
+from maptca.planner.schema import PlannerReply
+from maptca.sim.env import BimanualEnv, EnvConfig
+from maptca.sim.geometry import mat_to_quat, quat_to_mat, yaw_of
+from maptca.sim.ik import ArmIK
+from maptca.sim.objects import CATALOGUE
+from maptca.sim.plans import PAStep
+from maptca.sim.robot import ARMS, arm_slice
+from maptca.sim.scene import compile_scene
+from maptca.sim.task_space import CMD_PER_ARM
+from maptca.teleop.scripted import CARRY_SPEED, SPEED, ScriptedOperator
+
+log = logging.getLogger(__name__)
+
+TARGET_REFERENCED = ("move", "release", "tilt")   # the spout must end over the cup, wherever the kettle is
+TRACKED = ("move",)   # PAs whose outcome is where the held object ends up (a pour turns the kettle: not tracked)
+TRACK_GAIN, TRACK_MAX = 0.5, 0.006
+END_TOL = 0.01   # m: how close a moved object must hang to where the demo's did   # steering of a held object onto the demo's path: gain, m per step
+HEADED_SHAPES = ("box", "ellipsoid")   # shapes whose yaw matters to a grasp (spheres and cylinders: none)
+
+
+@dataclass
+class DPASource:
+    """The DPA's episodes in memory: per-episode rows and the frame arrays."""
+
+    rows: list[dict]
+    state: np.ndarray        # (N, 88)
+    env_state: np.ndarray    # (N, 14) object pose, target pose
+    command: np.ndarray      # (N, 14)
+    start: dict[int, int]    # episode index -> first frame
+    _fk: dict = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def load(cls, root: str | Path) -> "DPASource":
+        _, rows = read_dpa_meta(root)
+        data = load_dpa(root).hf_dataset.with_format("numpy")
+        ep = np.asarray(data["episode_index"]).reshape(-1)
+        start = {int(e): int(np.flatnonzero(ep == e)[0]) for e in np.unique(ep)}
+        return cls(rows, np.stack(data[OBS_STATE]), np.stack(data[OBS_ENV_STATE]), np.stack(data[ACTION_TASK_SPACE]),
+                   start)
+
+    def frames(self, episode: int, length: int) -> slice:
+        return slice(self.start[episode], self.start[episode] + length)
+
+    def hand_pose(self, row: dict, arm: str, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """The arm's grasp-site pose (position, quaternion) at one frame, by FK on the demo's scene."""
+        if row["task"] not in self._fk:
+            model = compile_scene(row["task"])
+            self._fk[row["task"]] = {a: ArmIK(model, a) for a in ARMS}
+        p, R = self._fk[row["task"]][arm].forward(self.state[frame, arm_slice(arm)])
+        return p, mat_to_quat(R)
+
+    def choose(self, step: PAStep, obj: str, rng: np.random.Generator) -> dict | None:
+        """A demo of the step's PA and arm: the same object, then target, then kind, at random among ties."""
+        cands = [r for r in self.rows if r["pa"] == step.pa and r["arm"] == step.arm]
+        if not cands:
+            return None
+        kind = CATALOGUE[obj].kind if obj in CATALOGUE else None
+
+        def score(r):
+            return (2 * (r["object"] == obj) + (r["target"] == step.target)
+                    + 0.5 * (kind is not None and r["object"] in CATALOGUE and CATALOGUE[r["object"]].kind == kind))
+        best = max(score(r) for r in cands)
+        pool = [r for r in cands if score(r) == best]
+        return pool[int(rng.integers(len(pool)))]
+
+
+def _rz(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+class RetargetingOperator(ScriptedOperator):
+    """Performs plan steps by replaying retargeted DPA demonstrations instead of the scripted skills."""
+
+    def __init__(self, env: BimanualEnv, source: DPASource, rng: np.random.Generator):
+        super().__init__(env)
+        self.source, self.rng = source, rng
+        self.used: dict[str, int] = {}   # step key -> DPA episode replayed
+
+    def _reference(self, step: PAStep, env_pose: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        """(position, yaw) of the step's reference: in the live scene, or from a DPA row's env state."""
+        use_target = step.pa in TARGET_REFERENCED and step.target is not None
+        if env_pose is not None:
+            pose = env_pose[7:14] if use_target else env_pose[:7]
+            return pose[:3].copy(), yaw_of(pose[3:7])
+        name = step.target if use_target else step.body
+        if name in self.env.h.body_id:
+            bid = self.env.h.body_id[name]
+            return self.env.data.xpos[bid].copy(), yaw_of(self.env.data.xquat[bid])
+        return self.env.pred.region(name).centre.copy(), 0.0
+
+    def skill(self, step: PAStep) -> Iterator:
+        obj = self.slot_objects.get(step.body, step.body)
+        row = self.source.choose(step, obj, self.rng)
+        if row is None:
+            raise ValueError(f"the DPA has no demonstration of {step.pa!r} by the {step.arm} arm")
+        self.used[step.key] = int(row["episode_index"])
+        arm, k = step.arm, ARMS.index(step.arm)
+        frames = self.source.frames(row["episode_index"], row["length"])
+        first = frames.start
+        demo_ref, demo_yaw = self._reference(step, self.source.env_state[first])
+        new_ref, new_yaw = self._reference(step)
+        shape = CATALOGUE[obj].shape if obj in CATALOGUE else None
+        turn = _rz(new_yaw - demo_yaw if shape in HEADED_SHAPES and step.pa not in TARGET_REFERENCED else 0.0)
+        hand_p, hand_q = self.source.hand_pose(row, arm, first)
+        start_p = new_ref + turn @ (hand_p - demo_ref)
+        start_q = mat_to_quat(turn @ quat_to_mat(hand_q))
+        if step.pa == "grasp":
+            self.grasp_preset(arm, step.body)
+        elif step.pa == "pull":
+            self.hook_preset(arm)
+        elif step.pa == "push" and step.body not in self.slot_objects and step.body != "cup":
+            self.layer.reset_synergy(arm)
+        cmds = self.source.command[frames, k * CMD_PER_ARM:(k + 1) * CMD_PER_ARM]
+        holding = step.pa not in ("grasp", "pull") and not (step.pa == "push" and step.body in ("drawer", "tray"))
+        yield from self._line(arm, start_p, start_q, float(cmds[0, 6]), speed=CARRY_SPEED if holding else SPEED)
+        # the demo's object path, re-anchored here: in a move or tilt, while the object is in the hand, the hand is
+        # steered so that the object follows it (the grip is never quite the demo's, so a pure replay drifts off the target)
+        obj_path = new_ref + (self.source.env_state[frames, :3] - demo_ref) @ turn.T
+        for i, c in enumerate(cmds):
+            pos = self.layer.pos[arm] + turn @ c[:3]
+            if step.pa in TRACKED and self.env.pred.held(arm, step.body):
+                err = obj_path[min(i + 1, len(obj_path) - 1)] - self._pos(step.body)
+                pos = pos + np.clip(TRACK_GAIN * err, -TRACK_MAX, TRACK_MAX)
+            rot = turn @ c[3:6]
+            dq = np.zeros(4)
+            mujoco.mju_axisAngle2Quat(dq, rot / max(np.linalg.norm(rot), 1e-12), float(np.linalg.norm(rot)))
+            quat = np.zeros(4)
+            mujoco.mju_mulQuat(quat, dq, self.layer.quat[arm])
+            self.trigger[arm] = float(c[6])
+            yield pos, quat, float(c[6])
+            self.env.pred.refresh()
+        if step.pa in TRACKED:
+            # closed loop on the demo's end state: re-aim until the object hangs where the demo's did
+            for _ in range(4):
+                err = obj_path[-1] - self._pos(step.body)
+                if float(np.hypot(*err[:2])) < END_TOL:
+                    break
+                yield from self._line(arm, self.layer.pos[arm] + err, self.layer.quat[arm], 1.0, speed=0.004)
+
+
+@dataclass
+class LHDemo:
+    """One synthesised whole-task demonstration (T frames)."""
+
+    seed: int
+    success: bool
+    pa_results: dict[str, bool]
+    source_episodes: dict[str, int]
+    state: np.ndarray           # (T, 88)
+    environment_state: np.ndarray   # (T, 7 * n_objects)
+    action: np.ndarray          # (T, 44)
+    command: np.ndarray         # (T, 14)
+    reward: np.ndarray          # (T,) R_LLM
+    r_dist: np.ndarray          # (T,) the R_dist part of R_LLM
+    step_index: np.ndarray      # (T, 2) the plan step each arm performs (index into the plan; -1: none)
+
+
+def synthesize(task: str, objects: tuple[str, ...], reply: PlannerReply, source: DPASource, seed: int) -> LHDemo:
+    """One LH demo of `reply` on the scene of `task` randomised from `seed`."""
+    steps = to_pa_steps(reply)
+    env = BimanualEnv(EnvConfig(task=task, objects=objects, action_mode="task"), plan=steps)
+    try:
+        env.reward_fn = RewardLLM(reply, env.model)
+        env.reset(seed=seed)
+        op = RetargetingOperator(env, source, np.random.default_rng(seed))
+        ep = op.run_steps(steps, max_steps=2500)
+    finally:
+        env.close()
+    index = {s.key: i for i, s in enumerate(steps)}
+    labels = np.full((len(ep.frames), 2), -1, dtype=np.int64)
+    for t, f in enumerate(ep.frames):
+        for key in f.get("checks", {}):
+            labels[t, ARMS.index(key.split("/")[0])] = index[key]
+    return LHDemo(seed=seed, success=ep.success, pa_results=dict(ep.pa_results), source_episodes=dict(op.used),
+                  state=np.stack([f["state"] for f in ep.frames]),
+                  environment_state=np.stack([f["environment_state"] for f in ep.frames]),
+                  action=np.stack([f["action"] for f in ep.frames]), command=np.stack([f["command"] for f in ep.frames]),
+                  reward=np.array([f["reward"] for f in ep.frames]),
+                  r_dist=np.array([f["reward_terms"].get("r_dist", 0.0) for f in ep.frames]), step_index=labels)

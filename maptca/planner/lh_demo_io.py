@@ -1,0 +1,68 @@
+"""LH_demo on disk: a LeRobot v3.0 dataset of synthesised whole-task demonstrations, one per scene variant."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from maptca.data.dpa import ROBOT_TYPE, faster_lerobot_writes, quiet_lerobot
+from maptca.data.features import (ACTION, ACTION_TASK_SPACE, DONE, OBS_ENV_STATE, OBS_STATE, POSE_NAMES, REWARD,
+                                  dpa_features)
+from maptca.io_utils import atomic_dir
+from maptca.planner.demo import LHDemo
+from maptca.torch_compat import ensure_torchvision_importable
+
+REWARD_DIST = "next.reward_dist"
+PLAN_STEP = "plan.step"   # per arm: index of the plan step it performs (-1: none)
+LH_META = "meta/lh_demo.json"
+
+
+def lh_demo_features(bodies: Sequence[str]) -> dict[str, dict]:
+    f = dpa_features()
+    f[OBS_ENV_STATE] = {"dtype": "float32", "shape": (7 * len(bodies),),
+                        "names": [f"{b}.{n}" for b in bodies for n in POSE_NAMES]}
+    f[REWARD_DIST] = {"dtype": "float32", "shape": (1,), "names": None}
+    f[PLAN_STEP] = {"dtype": "int64", "shape": (2,), "names": ["left", "right"]}
+    return f
+
+
+def write_lh_demos(demos: Sequence[LHDemo], root: str | Path, repo_id: str, fps: int, request: str,
+                   bodies: Sequence[str], meta: dict) -> Path:
+    """Writes the successful `demos` as one LeRobot dataset at `root` (atomically); `meta` goes to
+    ``meta/lh_demo.json`` with the per-demo outcomes."""
+    ensure_torchvision_importable()
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    good = [d for d in demos if d.success]
+    if not good:
+        raise ValueError(f"no successful LH demo among {len(demos)} to write to {root}")
+    root = Path(root).resolve()
+    with atomic_dir(root) as tmp, quiet_lerobot(), faster_lerobot_writes():
+        ds = LeRobotDataset.create(repo_id, fps, root=tmp / "ds", features=lh_demo_features(bodies),
+                                   robot_type=ROBOT_TYPE, use_videos=False)
+        try:
+            for d in good:
+                last = len(d.reward) - 1
+                for t in range(len(d.reward)):
+                    ds.add_frame({OBS_STATE: d.state[t].astype(np.float32),
+                                  OBS_ENV_STATE: d.environment_state[t].astype(np.float32),
+                                  ACTION: d.action[t].astype(np.float32),
+                                  ACTION_TASK_SPACE: d.command[t].astype(np.float32),
+                                  REWARD: np.array([d.reward[t]], np.float32),
+                                  REWARD_DIST: np.array([d.r_dist[t]], np.float32),
+                                  DONE: np.array([t == last]), PLAN_STEP: d.step_index[t].astype(np.int64),
+                                  "task": request})
+                ds.save_episode()
+        finally:
+            ds.finalize()
+        out = tmp / "ds"
+        outcomes = [{"seed": d.seed, "success": d.success, "frames": len(d.reward), "pa_results": d.pa_results,
+                     "dpa_episodes": d.source_episodes} for d in demos]
+        (out / LH_META).write_text(json.dumps({**meta, "request": request, "demos": outcomes}, indent=1))
+        for p in out.iterdir():
+            p.rename(tmp / p.name)
+        out.rmdir()
+    return root
