@@ -6,7 +6,8 @@
   ``composer`` always runs; ``openai`` / ``ollama`` run when ``MAPTCA_LLM_BASE_URL`` points at a server.
 - ``plan_execution_success`` per partition: the validated composer plan executed by the scripted operator on
   randomised scenes, fraction with every PA meeting its success predicate.
-- ``demo_success``: null. LH_demo synthesis from retargeted DPA episodes is not built yet (see the README).
+- ``demo_success`` per partition: LH demos synthesised from retargeted DPA episodes (`maptca.planner.demo`) for
+  the composer's plan on randomised scenes, fraction whose PAs all meet their success conditions.
 
     python -m benchmarks.planner [--quick] [--dpa datasets/maptca/dpa] [--scenes 5]
 """
@@ -24,6 +25,7 @@ from pathlib import Path
 from maptca.data.collect import collect_demos, recording_jobs
 from maptca.data.dpa import write_dpa
 from maptca.planner.backends import Backend, BackendConfig, BackendError
+from maptca.planner.demo import DPASource, synthesize
 from maptca.planner.planner import PlanningError, plan
 from maptca.planner.request import build_request
 from maptca.planner.sanity import reward_along_execution
@@ -34,16 +36,16 @@ from maptca.sim.env import BimanualEnv, EnvConfig
 from maptca.sim.tasks import TASKS, VARIANTS, variant
 
 REQUESTS = Path(__file__).resolve().parent / "data" / "retrieval_requests.json"
-TARGETS = {"retrieval_top1": 0.95, "plan_valid_rate.composer": 1.0}
+TARGETS = {"retrieval_top1": 0.95, "plan_valid_rate.composer": 1.0, "min_demo_success": 0.9}
 
 
-def _index(dpa: str | None, embedder: Embedder) -> RagIndex:
+def _dpa(dpa: str | None) -> Path:
     if dpa and Path(dpa, "meta", "dpa.json").exists():
-        return RagIndex.build(build_entries(dpa), embedder)
+        return Path(dpa)
     root = Path(tempfile.mkdtemp()) / "dpa"
-    print(f"[planner] no DPA at {dpa}: recording one round into {root}", flush=True)
-    write_dpa(collect_demos(recording_jobs(1, seed=0), workers=2, progress=False), root, "bench/dpa", fps=25)
-    return RagIndex.build(build_entries(root), embedder)
+    print(f"[planner] no DPA at {dpa}: recording two rounds into {root}", flush=True)
+    write_dpa(collect_demos(recording_jobs(2, seed=0), workers=2, progress=False), root, "bench/dpa", fps=25)
+    return root
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -55,7 +57,9 @@ def main(argv: list[str] | None = None) -> dict:
     n_scenes = args.scenes or (2 if args.quick else 10)
     t0 = time.perf_counter()
     embedder = Embedder()
-    index = _index(args.dpa, embedder)
+    dpa = _dpa(args.dpa)
+    index = RagIndex.build(build_entries(dpa), embedder)
+    source = DPASource.load(dpa)
 
     reqs = json.loads(REQUESTS.read_text())["requests"]
     misses = []
@@ -71,13 +75,14 @@ def main(argv: list[str] | None = None) -> dict:
         backends += [BackendConfig(name=n, cache_dir=str(Path("outputs") / "planner_cache")) for n in ("openai", "ollama")]
     valid: dict[str, float | str] = {}
     execution: dict[str, float] = {}
+    demo_success: dict[str, float] = {}
     for cfg in backends:
         backend, ok, total = Backend(cfg), 0, 0
         try:
             for partition in VARIANTS:
                 task, objects = variant(partition)
                 env = BimanualEnv(EnvConfig(task=task, objects=objects))
-                wins = 0
+                wins = demos = 0
                 for seed in range(n_scenes):
                     env.reset(seed=seed)
                     req = build_request(TASKS[task].request, env.scene_descriptor(), index, embedder)
@@ -89,8 +94,12 @@ def main(argv: list[str] | None = None) -> dict:
                     ok += 1
                     if cfg.name == "composer":
                         wins += int(reward_along_execution(task, objects, result.reply, seed=seed)["success"])
+                        demos += int(synthesize(task, objects, result.reply, source, seed=seed).success)
                 if cfg.name == "composer":
                     execution[partition] = round(wins / n_scenes, 3)
+                    demo_success[partition] = round(demos / n_scenes, 3)
+                    print(f"[planner] {partition}: plan execution {execution[partition]}, "
+                          f"demo_success {demo_success[partition]}", flush=True)
                 env.close()
             valid[cfg.name] = round(ok / total, 4)
         except BackendError as e:
@@ -98,10 +107,11 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"[planner] {cfg.name}: plan_valid_rate {valid[cfg.name]}", flush=True)
     out = {"retrieval_top1": round(top1, 4), "retrieval_requests": len(reqs), "retrieval_misses": misses,
            "plan_valid_rate": valid, "plan_execution_success": execution, "scenes_per_partition": n_scenes,
-           "demo_success": None, "demo_success_note": "LH_demo synthesis is not built yet",
+           "demo_success": demo_success, "min_demo_success": min(demo_success.values()) if demo_success else None,
            "seconds": round(time.perf_counter() - t0, 1), "targets": TARGETS}
     out["targets_met"] = {"retrieval_top1": top1 >= TARGETS["retrieval_top1"],
-                          "plan_valid_rate.composer": valid.get("composer") == 1.0}
+                          "plan_valid_rate.composer": valid.get("composer") == 1.0,
+                          "min_demo_success": bool(demo_success) and min(demo_success.values()) >= 0.9}
     print(json.dumps(out), flush=True)
     return out
 

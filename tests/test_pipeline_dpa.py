@@ -54,7 +54,8 @@ def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
     root = datasets / "maptca" / "dpa"
 
     first = run_main.run("smoke", ["lh1"], **kw)
-    assert first == {"lh1": ["scene"], "-": ["pa_dataset"]}
+    downstream = ["lh_demo", "lh_plan", "r_llm"]
+    assert first == {"lh1": ["scene", *downstream], "-": ["d_rag", "pa_dataset"]}
     instance = DagsterInstance.get()
     assert _check_passed(instance)
     episodes_1, hash_1 = read_dpa_meta(root)[0]["summary"]["total_episodes"], _content_hash(root)
@@ -71,9 +72,10 @@ def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
     assert check_dpa(root, covered_pairs()) == []
     assert list((datasets / "maptca").glob(".dpa.tmp-*")), "the killed write left its temp folder (expected)"
 
-    # only the episode count changed: pa_dataset is recomputed, the scene is not; the temp folder is cleared
+    # only the episode count changed: pa_dataset and what depends on it are recomputed, the scene is not; the
+    # killed write's temp folder is cleared
     third = run_main.run("smoke", ["lh1"], overrides=["pa_dataset.rounds=2"], **kw)
-    assert third == {"lh1": [], "-": ["pa_dataset"]}
+    assert third == {"lh1": downstream, "-": ["d_rag", "pa_dataset"]}
     assert not list((datasets / "maptca").glob(".dpa.*"))
     meta, _ = read_dpa_meta(root)
     assert meta["config"]["rounds"] == 2 and meta["summary"]["total_episodes"] > episodes_1

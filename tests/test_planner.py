@@ -266,3 +266,36 @@ def test_validation_catches_a_push_before_the_release(rag):
     errors = validate_reply(reply, req.env_d, None, 60.0)
     env.close()
     assert any("pushes the drawer before" in e for e in errors), errors
+
+
+# --- LH_demo synthesis ------------------------------------------------------------------------------------------
+def test_lh_demo_from_retargeted_dpa_episodes(rag, smoke_dpa, tmp_path):
+    from maptca.planner.demo import DPASource, synthesize
+    from maptca.planner.lh_demo_io import LH_META, PLAN_STEP, write_lh_demos
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    embedder, index = rag
+    env = planning_scene("lh1")
+    req = build_request(TASKS["lh1"].request, env.scene_descriptor(), index, embedder)
+    reply = plan(req, Backend(BackendConfig()), Reachability(env.model)).reply
+    bodies = list(env.h.task_bodies)
+    env.close()
+    source = DPASource.load(smoke_dpa[0])
+    demo = synthesize("lh1", (), reply, source, seed=11)
+    assert demo.success, demo.pa_results
+    # every step replayed a DPA episode of its own PA and arm
+    rows = {r["episode_index"]: r for r in source.rows}
+    for key, ep in demo.source_episodes.items():
+        arm, pa, _ = key.split("/")
+        assert (rows[ep]["pa"], rows[ep]["arm"]) == (pa, arm)
+    tenth = len(demo.reward) // 10
+    assert demo.reward[-tenth:].mean() > demo.reward[:tenth].mean() + 3   # most success bonuses earned
+    assert set(np.unique(demo.step_index[:, 0])) >= {-1, 0, 1, 2, 3}      # the left arm went through its 4 steps
+    root = write_lh_demos([demo], tmp_path / "lh_demo", "t/lh", 25, TASKS["lh1"].request, bodies, meta={})
+    ds = LeRobotDataset("t/lh", root=root)
+    assert ds.num_episodes == 1 and ds.num_frames == len(demo.reward)
+    assert ds[0]["task"] == TASKS["lh1"].request and tuple(ds[0][PLAN_STEP].shape) == (2,)
+    np.testing.assert_allclose(float(ds[len(demo.reward) - 1]["next.reward"]), demo.reward[-1], rtol=1e-6)
+    assert json.loads((root / LH_META).read_text())["demos"][0]["success"]
+    with pytest.raises(ValueError, match="no successful LH demo"):
+        write_lh_demos([], tmp_path / "none", "t/none", 25, "x", bodies, meta={})

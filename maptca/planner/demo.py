@@ -41,8 +41,9 @@ from maptca.teleop.scripted import CARRY_SPEED, SPEED, ScriptedOperator
 log = logging.getLogger(__name__)
 
 TARGET_REFERENCED = ("move", "release", "tilt")   # the spout must end over the cup, wherever the kettle is
-TRACKED = ("move",)   # PAs whose outcome is where the held object ends up (a pour turns the kettle: not tracked)
+TRACKED = ("move", "tilt")   # PAs whose outcome is where a held object's point ends up relative to the target
 TRACK_GAIN, TRACK_MAX = 0.5, 0.006
+CLOSING = 0.5    # trigger value at which a grasp's fingers are closing on the object
 END_TOL = 0.01   # m: how close a moved object must hang to where the demo's did   # steering of a held object onto the demo's path: gain, m per step
 HEADED_SHAPES = ("box", "ellipsoid")   # shapes whose yaw matters to a grasp (spheres and cylinders: none)
 
@@ -134,22 +135,32 @@ class RetargetingOperator(ScriptedOperator):
         hand_p, hand_q = self.source.hand_pose(row, arm, first)
         start_p = new_ref + turn @ (hand_p - demo_ref)
         start_q = mat_to_quat(turn @ quat_to_mat(hand_q))
+        cmds = self.source.command[frames, k * CMD_PER_ARM:(k + 1) * CMD_PER_ARM]
         if step.pa == "grasp":
-            self.grasp_preset(arm, step.body)
+            # a demo of another object: the device's grasp preset for *this* one says where the hand closes, so
+            # the demo is shifted sideways to be over that point when its fingers start to close
+            plan = self.grasp_preset(arm, step.body)
+            j = int(np.argmax(cmds[:, 6] >= CLOSING))
+            closing_p, _ = self.source.hand_pose(row, arm, first + j)
+            shift = plan.site_pos - (new_ref + turn @ (closing_p - demo_ref))
+            if row["object"] != obj:   # a demo of this very object already closes in the right place
+                start_p = start_p + np.array([shift[0], shift[1], 0.0])   # heights: the demo's own
         elif step.pa == "pull":
             self.hook_preset(arm)
         elif step.pa == "push" and step.body not in self.slot_objects and step.body != "cup":
             self.layer.reset_synergy(arm)
-        cmds = self.source.command[frames, k * CMD_PER_ARM:(k + 1) * CMD_PER_ARM]
         holding = step.pa not in ("grasp", "pull") and not (step.pa == "push" and step.body in ("drawer", "tray"))
         yield from self._line(arm, start_p, start_q, float(cmds[0, 6]), speed=CARRY_SPEED if holding else SPEED)
-        # the demo's object path, re-anchored here: in a move or tilt, while the object is in the hand, the hand is
-        # steered so that the object follows it (the grip is never quite the demo's, so a pure replay drifts off the target)
-        obj_path = new_ref + (self.source.env_state[frames, :3] - demo_ref) @ turn.T
+        # the demo's path of what matters (a moved object's centre, a tilted kettle's spout tip), re-anchored on
+        # the live target: while the object is in the hand, the hand is steered so that the point follows the
+        # path (the grip is never quite the demo's, so a pure replay drifts off the target)
+        demo_points = self._tracked_points(step, self.source.env_state[frames, :7])
+        demo_refs = self.source.env_state[frames, 7:10]
+        path = lambda i: self._reference(step)[0] + turn @ (demo_points[i] - demo_refs[i])   # noqa: E731
         for i, c in enumerate(cmds):
             pos = self.layer.pos[arm] + turn @ c[:3]
             if step.pa in TRACKED and self.env.pred.held(arm, step.body):
-                err = obj_path[min(i + 1, len(obj_path) - 1)] - self._pos(step.body)
+                err = path(min(i + 1, len(cmds) - 1)) - self._live_point(step)
                 pos = pos + np.clip(TRACK_GAIN * err, -TRACK_MAX, TRACK_MAX)
             rot = turn @ c[3:6]
             dq = np.zeros(4)
@@ -160,12 +171,24 @@ class RetargetingOperator(ScriptedOperator):
             yield pos, quat, float(c[6])
             self.env.pred.refresh()
         if step.pa in TRACKED:
-            # closed loop on the demo's end state: re-aim until the object hangs where the demo's did
+            # closed loop on the demo's end state: re-aim until the point is where the demo's was
             for _ in range(4):
-                err = obj_path[-1] - self._pos(step.body)
+                err = path(len(cmds) - 1) - self._live_point(step)
                 if float(np.hypot(*err[:2])) < END_TOL:
                     break
                 yield from self._line(arm, self.layer.pos[arm] + err, self.layer.quat[arm], 1.0, speed=0.004)
+
+    def _tracked_points(self, step: PAStep, poses: np.ndarray) -> np.ndarray:
+        """(T, 3): the tracked point of each object pose (T, 7): the spout tip for a tilt, else the centre."""
+        if step.pa != "tilt":
+            return poses[:, :3]
+        tip = self.env.model.site_pos[self.env.h.site_id["kettle_spout_tip"]]
+        return np.stack([p[:3] + quat_to_mat(p[3:7]) @ tip for p in poses])
+
+    def _live_point(self, step: PAStep) -> np.ndarray:
+        if step.pa == "tilt":
+            return self.env.data.site_xpos[self.env.h.site_id["kettle_spout_tip"]].copy()
+        return self._pos(step.body)
 
 
 @dataclass
