@@ -16,7 +16,7 @@ from typing import Any
 PRESETS: dict[str, dict[str, Any]] = {
     # one recording round: every (PA, arm) demonstrated about once; a few seconds of simulation
     "smoke": {"ops": {"pa_dataset": {"config": {"rounds": 1, "rrd_episodes_per_pa": 1}},
-                      "lh_demo": {"config": {"demos": 1, "max_tries": 4}}}},
+                      "lh_demo": {"config": {"demos": 1, "max_tries": 8}}}},
     # enough demos per PA and arm for retrieval and LH-demo synthesis, about a minute here
     "default": {"ops": {"pa_dataset": {"config": {"rounds": 6}}, "lh_demo": {"config": {"demos": 4, "max_tries": 16}}}},
     "paper": {"ops": {"pa_dataset": {"config": {"rounds": 50, "workers": 8}},

@@ -1,7 +1,8 @@
 """LH_demo: whole-task demonstrations synthesised from the DPA for a validated plan.
 
 For each planned PA a demonstration of the same PA and arm is retrieved from the DPA (preferring the same
-object, then the same target, then the same kind), *retargeted* to this scene, and executed in simulation:
+target, then the session the arm's previous demo came from, then the same object, then the same kind),
+*retargeted* to this scene, and executed in simulation:
 
 - the demo's hand pose at its first frame is expressed relative to its reference (the PA's object for grasp,
   lift, hold, pull, push; its target for move, release and tilt) and re-anchored on the same reference here
@@ -79,15 +80,19 @@ class DPASource:
         p, R = self._fk[row["task"]][arm].forward(self.state[frame, arm_slice(arm)])
         return p, mat_to_quat(R)
 
-    def choose(self, step: PAStep, obj: str, rng: np.random.Generator) -> dict | None:
-        """A demo of the step's PA and arm: the same object, then target, then kind, at random among ties."""
+    def choose(self, step: PAStep, obj: str, rng: np.random.Generator, after: dict | None = None) -> dict | None:
+        """A demo of the step's PA and arm: the same target, then the recording session that gave the arm's
+        previous demo (`after`: its steps then start where the last one ended), then the same object, then
+        kind; at random among ties."""
         cands = [r for r in self.rows if r["pa"] == step.pa and r["arm"] == step.arm]
         if not cands:
             return None
         kind = CATALOGUE[obj].kind if obj in CATALOGUE else None
 
         def score(r):
-            return (2 * (r["object"] == obj) + (r["target"] == step.target)
+            # a demo toward another target is a different motion: the target decides first, then the object
+            chained = after is not None and (r["session"], r["seed"]) == (after["session"], after["seed"])
+            return (10 * (r["target"] == step.target) + 3 * chained + 2 * (r["object"] == obj)
                     + 0.5 * (kind is not None and r["object"] in CATALOGUE and CATALOGUE[r["object"]].kind == kind))
         best = max(score(r) for r in cands)
         pool = [r for r in cands if score(r) == best]
@@ -106,6 +111,7 @@ class RetargetingOperator(ScriptedOperator):
         super().__init__(env)
         self.source, self.rng = source, rng
         self.used: dict[str, int] = {}   # step key -> DPA episode replayed
+        self.last_row: dict[str, dict | None] = {}   # arm -> the DPA row its previous step replayed
 
     def _reference(self, step: PAStep, env_pose: np.ndarray | None = None) -> tuple[np.ndarray, float]:
         """(position, yaw) of the step's reference: in the live scene, or from a DPA row's env state."""
@@ -121,7 +127,8 @@ class RetargetingOperator(ScriptedOperator):
 
     def skill(self, step: PAStep) -> Iterator:
         obj = self.slot_objects.get(step.body, step.body)
-        row = self.source.choose(step, obj, self.rng)
+        row = self.source.choose(step, obj, self.rng, after=self.last_row.get(step.arm))
+        self.last_row[step.arm] = row
         if row is None:
             raise ValueError(f"the DPA has no demonstration of {step.pa!r} by the {step.arm} arm")
         self.used[step.key] = int(row["episode_index"])
