@@ -156,6 +156,9 @@ class RetargetingOperator(ScriptedOperator):
             self.hook_preset(arm)
         elif step.pa == "push" and step.body not in self.slot_objects and step.body != "cup":
             self.layer.reset_synergy(arm)
+        if step.pa == "release" and self.env.pred.held(arm, step.body):
+            # the move before it already put the object where the demo's hung: let go from right here
+            start_p, start_q = self.layer.pos[arm].copy(), self.layer.quat[arm].copy()
         holding = step.pa not in ("grasp", "pull") and not (step.pa == "push" and step.body in ("drawer", "tray"))
         yield from self._line(arm, start_p, start_q, float(cmds[0, 6]), speed=CARRY_SPEED if holding else SPEED)
         # the demo's path of what matters (a moved object's centre, a tilted kettle's spout tip), re-anchored on
