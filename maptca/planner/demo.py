@@ -92,7 +92,12 @@ class DPASource:
         def score(r):
             # a demo toward another target is a different motion: the target decides first, then the object
             chained = after is not None and (r["session"], r["seed"]) == (after["session"], after["seed"])
-            return (10 * (r["target"] == step.target) + 3 * chained + 2 * (r["object"] == obj)
+            # an object never demonstrated (unseen): the demo of the most similar one, by shape, then size
+            alike = 0.0
+            if obj in CATALOGUE and r["object"] in CATALOGUE:
+                a, b = CATALOGUE[obj], CATALOGUE[r["object"]]
+                alike = 0.5 * (a.shape == b.shape) - 20 * abs(a.half_height - b.half_height)
+            return (10 * (r["target"] == step.target) + 3 * chained + 2 * (r["object"] == obj) + alike
                     + 0.5 * (kind is not None and r["object"] in CATALOGUE and CATALOGUE[r["object"]].kind == kind))
         best = max(score(r) for r in cands)
         pool = [r for r in cands if score(r) == best]
