@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from dagster import AssetCheckKey, AssetKey, DagsterInstance
 
 from assets_defs.pa_dataset import _content_hash
@@ -81,3 +82,14 @@ def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
     assert meta["config"]["rounds"] == 2 and meta["summary"]["total_episodes"] > episodes_1
     assert _check_passed(instance)
     assert run_main.run("smoke", ["lh1"], overrides=["pa_dataset.rounds=2"], **kw) == {"lh1": [], "-": []}
+
+    # a planner server that is down: the run fails naming it, and the last good plan stays as it was
+    plan_file = out / "planner" / "lh1" / "plan.json"
+    before = plan_file.read_bytes()
+    with pytest.raises(Exception, match="127.0.0.1:9"):
+        run_main.run("smoke", ["lh1"], overrides=["pa_dataset.rounds=2", "lh_plan.backend=openai",
+                                                   "lh_plan.base_url=http://127.0.0.1:9", "lh_plan.http_retries=0",
+                                                   "lh_plan.timeout_s=2"], **kw)
+    assert plan_file.read_bytes() == before
+    assert not list(plan_file.parent.parent.glob(".lh1.*")), "no half-written plan folder"
+
