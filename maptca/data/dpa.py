@@ -71,16 +71,10 @@ def write_dpa(demos: Iterable[PADemo], root: str | Path, repo_id: str, fps: int,
         image_shape: (H, W, 3) when the demos carry camera images.
         config: the settings that produced the demos, stored in ``meta/dpa.json``.
     """
-    ensure_torchvision_importable()
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     root = Path(root).resolve()
     episodes, frames, failures = Counter(), Counter(), Counter()
     rows = []
-    with atomic_dir(root) as tmp, quiet_lerobot(), faster_lerobot_writes():
-        # lerobot creates the dataset folder itself and refuses an existing one
-        ds = LeRobotDataset.create(repo_id, fps, root=tmp / "ds", features=dpa_features(image_shape),
-                                   robot_type=ROBOT_TYPE, use_videos=False)
+    with new_lerobot_dataset(root, repo_id, fps, dpa_features(image_shape)) as (ds, out):
         try:
             for demo in demos:
                 key = (demo.pa, demo.arm)
@@ -95,20 +89,36 @@ def write_dpa(demos: Iterable[PADemo], root: str | Path, repo_id: str, fps: int,
             ds.finalize()
         if not rows:
             raise ValueError(f"no successful demonstration to write ({sum(failures.values())} failed)")
-        out = tmp / "ds"
         pq.write_table(pa.Table.from_pylist(rows), out / DPA_EPISODES)
         summary = DPASummary(str(root), _nested(episodes), _nested(frames), _nested(failures),
                              len(rows), int(sum(frames.values())), int(sum(failures.values())))
         meta = {"format": FORMAT, "repo_id": repo_id, "fps": fps, "pa_specs": pa_specs(),
                 "summary": asdict(summary), "config": config or {}}
         (out / DPA_META).write_text(json.dumps(meta, indent=1, default=str))
+    log.info("DPA: %d episodes, %d frames, %d failed demos -> %s", summary.total_episodes, summary.total_frames,
+             summary.total_failures, root)
+    return summary
+
+
+@contextmanager
+def new_lerobot_dataset(root: Path, repo_id: str, fps: int, features: dict) -> Iterator[tuple]:
+    """Yields (a new ``LeRobotDataset``, the folder it writes to) for a dataset that will replace `root` whole.
+
+    It is written in a temp folder beside `root` (with lerobot's per-episode chatter silenced and its two slow
+    steps replaced, see below); when the body returns (after ``finalize()`` and any extra metadata files), the
+    finished dataset is swapped in for `root`; if it raises, `root` is untouched.
+    """
+    ensure_torchvision_importable()
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    with atomic_dir(root) as tmp, quiet_lerobot(), faster_lerobot_writes():
+        out = tmp / "ds"   # lerobot creates the dataset folder itself and refuses an existing one
+        ds = LeRobotDataset.create(repo_id, fps, root=out, features=features, robot_type=ROBOT_TYPE, use_videos=False)
+        yield ds, out
         # the finished dataset becomes the temp folder's content, then the whole folder is swapped in
         for p in out.iterdir():
             p.rename(tmp / p.name)
         out.rmdir()
-    log.info("DPA: %d episodes, %d frames, %d failed demos -> %s", summary.total_episodes, summary.total_frames,
-             summary.total_failures, root)
-    return summary
 
 
 @contextmanager

@@ -8,12 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-from maptca.data.dpa import ROBOT_TYPE, faster_lerobot_writes, quiet_lerobot
+from maptca.data.dpa import new_lerobot_dataset
 from maptca.data.features import (ACTION, ACTION_TASK_SPACE, DONE, OBS_ENV_STATE, OBS_STATE, POSE_NAMES, REWARD,
                                   dpa_features)
-from maptca.io_utils import atomic_dir
 from maptca.planner.demo import LHDemo
-from maptca.torch_compat import ensure_torchvision_importable
 
 REWARD_DIST = "next.reward_dist"
 PLAN_STEP = "plan.step"   # per arm: index of the plan step it performs (-1: none)
@@ -33,16 +31,11 @@ def write_lh_demos(demos: Sequence[LHDemo], root: str | Path, repo_id: str, fps:
                    bodies: Sequence[str], meta: dict) -> Path:
     """Writes the successful `demos` as one LeRobot dataset at `root` (atomically); `meta` goes to
     ``meta/lh_demo.json`` with the per-demo outcomes."""
-    ensure_torchvision_importable()
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     good = [d for d in demos if d.success]
     if not good:
         raise ValueError(f"no successful LH demo among {len(demos)} to write to {root}")
     root = Path(root).resolve()
-    with atomic_dir(root) as tmp, quiet_lerobot(), faster_lerobot_writes():
-        ds = LeRobotDataset.create(repo_id, fps, root=tmp / "ds", features=lh_demo_features(bodies),
-                                   robot_type=ROBOT_TYPE, use_videos=False)
+    with new_lerobot_dataset(root, repo_id, fps, lh_demo_features(bodies)) as (ds, out):
         try:
             for d in good:
                 last = len(d.reward) - 1
@@ -58,11 +51,7 @@ def write_lh_demos(demos: Sequence[LHDemo], root: str | Path, repo_id: str, fps:
                 ds.save_episode()
         finally:
             ds.finalize()
-        out = tmp / "ds"
         outcomes = [{"seed": d.seed, "success": d.success, "frames": len(d.reward), "pa_results": d.pa_results,
                      "dpa_episodes": d.source_episodes} for d in demos]
         (out / LH_META).write_text(json.dumps({**meta, "request": request, "demos": outcomes}, indent=1))
-        for p in out.iterdir():
-            p.rename(tmp / p.name)
-        out.rmdir()
     return root
