@@ -2,7 +2,6 @@
 
 # No `from __future__ import annotations` here: Dagster checks the `context` annotation at definition time.
 import json
-from pathlib import Path
 
 import numpy as np
 from dagster import (AssetCheckExecutionContext, AssetCheckResult, AssetCheckSeverity, AssetExecutionContext, Config,
@@ -13,11 +12,14 @@ from assets_defs.code_version import code_version_of
 from assets_defs.pa_dataset import pa_dataset
 from assets_defs.partitions import variant_partitions
 from assets_defs.planner import _load_reply, lh_plan, r_llm
-from assets_defs.rag import latest_path
+from assets_defs.lineage import check_partitions, latest_path
 from assets_defs.resources import Storage
+from maptca.data.dpa import load_lerobot
+from maptca.data.features import REWARD
 from maptca.planner.demo import DPASource, synthesize
 from maptca.planner.lh_demo_io import LH_META, write_lh_demos
 from maptca.planner.planner import planning_scene
+from maptca.planner.sanity import reward_rises
 from maptca.sim.tasks import TASKS, variant
 
 LH_DEMO_CODE_VERSION = code_version_of("maptca.planner.demo", "maptca.planner.lh_demo_io", "maptca.planner.reward",
@@ -69,44 +71,36 @@ def lh_demo(context: AssetExecutionContext, config: LHDemoConfig, storage: Stora
 @asset_check(asset=lh_demo, blocking=True,
              description="loads with lerobot; every kept demo met all its PAs' success conditions and R_LLM rose")
 def lh_demo_sound(context: AssetCheckExecutionContext, storage: Storage) -> AssetCheckResult:
-    partition = (context.run.tags or {}).get("dagster/partition")
-    root = storage.dataset_path(f"maptca/lh_demo_{partition}")
-    problems = []
-    try:
-        ds = load_dpa_like(root)
-        meta = json.loads((Path(root) / LH_META).read_text())
-    except Exception as e:  # noqa: BLE001 - any failure to load is the finding
-        return AssetCheckResult(passed=False, severity=AssetCheckSeverity.ERROR,
-                                metadata={"problems": f"does not load: {type(e).__name__}: {e}"})
-    kept = [d for d in meta["demos"] if d["success"]]
-    if ds.num_episodes != len(kept):
-        problems.append(f"{ds.num_episodes} episodes on disk, {len(kept)} successful demos in the metadata")
-    data = ds.hf_dataset.with_format("numpy")
-    ep, r = np.asarray(data["episode_index"]).reshape(-1), np.stack(data["next.reward"]).reshape(-1)
-    for e in np.unique(ep):
-        x = r[ep == e]
-        tenth = max(1, len(x) // 10)
-        if not x[-tenth:].mean() > x[:tenth].mean():
-            problems.append(f"episode {int(e)}: R_LLM does not rise ({x[:tenth].mean():.2f} -> {x[-tenth:].mean():.2f})")
+    problems, episodes = [], 0
+    for partition in check_partitions(context, lh_demo.key):
+        root = storage.dataset_path(f"maptca/lh_demo_{partition}")
+        try:
+            ds = load_lerobot(root)
+            meta = json.loads((root / LH_META).read_text())
+        except Exception as e:  # noqa: BLE001 - any failure to load is the finding
+            problems.append(f"{partition}: does not load: {type(e).__name__}: {e}")
+            continue
+        episodes += ds.num_episodes
+        kept = [d for d in meta["demos"] if d["success"]]
+        if ds.num_episodes != len(kept):
+            problems.append(f"{partition}: {ds.num_episodes} episodes on disk, {len(kept)} successful demos in the "
+                            "metadata")
+        data = ds.hf_dataset.with_format("numpy")
+        ep, r = np.asarray(data["episode_index"]).reshape(-1), np.stack(data[REWARD]).reshape(-1)
+        for e in np.unique(ep):
+            rises, first, last = reward_rises(r[ep == e])
+            if not rises:
+                problems.append(f"{partition} episode {int(e)}: R_LLM does not rise ({first:.2f} -> {last:.2f})")
     return AssetCheckResult(passed=not problems, severity=AssetCheckSeverity.ERROR,
                             metadata={"problems": MetadataValue.md("\n".join(f"- {p}" for p in problems) or "none"),
-                                      "episodes": ds.num_episodes})
+                                      "episodes": episodes})
 
 
 @asset_check(asset=lh_demo, blocking=False, description=f"demo success rate >= {SUCCESS_TARGET}")
 def lh_demo_success_rate(context: AssetCheckExecutionContext, storage: Storage) -> AssetCheckResult:
-    partition = (context.run.tags or {}).get("dagster/partition")
-    meta = json.loads((storage.dataset_path(f"maptca/lh_demo_{partition}") / LH_META).read_text())
-    rate = float(meta["success_rate"])
-    return AssetCheckResult(passed=rate >= SUCCESS_TARGET, severity=AssetCheckSeverity.WARN,
-                            metadata={"demo_success": rate, "tries": meta["tries"]})
-
-
-def load_dpa_like(root):
-    """A LeRobot dataset at `root` (offline), whatever its repo id."""
-    from maptca.torch_compat import ensure_torchvision_importable
-
-    ensure_torchvision_importable()
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    return LeRobotDataset(f"maptca/{Path(root).name}", root=Path(root))
+    rates = {}
+    for partition in check_partitions(context, lh_demo.key):
+        meta = json.loads((storage.dataset_path(f"maptca/lh_demo_{partition}") / LH_META).read_text())
+        rates[partition] = float(meta["success_rate"])
+    return AssetCheckResult(passed=all(r >= SUCCESS_TARGET for r in rates.values()), severity=AssetCheckSeverity.WARN,
+                            metadata={"demo_success": MetadataValue.json(rates)})

@@ -9,6 +9,7 @@ from dagster import (AssetCheckExecutionContext, AssetCheckResult, AssetCheckSev
 from pydantic import Field
 
 from assets_defs.code_version import code_version_of
+from assets_defs.lineage import latest_path
 from assets_defs.resources import Storage
 from assets_defs.scene import scene
 from maptca.data.collect import collect_demos, recording_jobs
@@ -72,11 +73,10 @@ def pa_dataset(context: AssetExecutionContext, config: PADatasetConfig, storage:
 @asset_check(asset=pa_dataset, blocking=True, description="loads with lerobot; every PA and both arms; no NaN; "
              "stats match the data; episodes end done on a rewarded step")
 def pa_dataset_integrity(context: AssetCheckExecutionContext, storage: Storage) -> AssetCheckResult:
-    record = context.instance.get_latest_materialization_event(pa_dataset.key)
-    path = record.asset_materialization.metadata["path"].value if record and record.asset_materialization else None
-    if path is None:
-        return AssetCheckResult(passed=False, severity=AssetCheckSeverity.ERROR,
-                                metadata={"problems": "no materialization of pa_dataset with a path"})
+    try:
+        path = latest_path(context, pa_dataset.key)
+    except FileNotFoundError as e:
+        return AssetCheckResult(passed=False, severity=AssetCheckSeverity.ERROR, metadata={"problems": str(e)})
     problems = check_dpa(path, covered_pairs())
     return AssetCheckResult(passed=not problems, severity=AssetCheckSeverity.ERROR,
                             metadata={"path": MetadataValue.path(str(path)), "problem_count": len(problems),

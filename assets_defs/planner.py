@@ -4,6 +4,7 @@
 # No `from __future__ import annotations` here: Dagster checks the `context` annotation at definition time.
 import hashlib
 import json
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -13,7 +14,8 @@ from pydantic import Field
 
 from assets_defs.code_version import code_version_of
 from assets_defs.partitions import variant_partitions
-from assets_defs.rag import d_rag, latest_path
+from assets_defs.lineage import check_partitions, latest_path
+from assets_defs.rag import d_rag
 from assets_defs.resources import Storage
 from assets_defs.scene import scene
 from maptca.planner.backends import BackendConfig
@@ -119,7 +121,7 @@ def r_llm(context: AssetExecutionContext, storage: Storage) -> MaterializeResult
 @asset_check(asset=lh_plan, blocking=True, description="the stored plan passes schema and every validation check")
 def lh_plan_valid(context: AssetCheckExecutionContext, storage: Storage) -> AssetCheckResult:
     problems = {}
-    for partition in _materialized_partitions(context, lh_plan.key):
+    for partition in check_partitions(context, lh_plan.key):
         task, objects = variant(partition)
         try:
             reply = _load_reply(str(storage.path("planner", partition)))
@@ -139,7 +141,7 @@ def lh_plan_valid(context: AssetCheckExecutionContext, storage: Storage) -> Asse
              description="R_LLM rises along an execution of the plan by the scripted operator, which succeeds")
 def r_llm_rises(context: AssetCheckExecutionContext, storage: Storage) -> AssetCheckResult:
     results = {}
-    for partition in _materialized_partitions(context, r_llm.key):
+    for partition in check_partitions(context, r_llm.key):
         task, objects = variant(partition)
         reply = _load_reply(str(storage.path("planner", partition)))
         out = None
@@ -153,17 +155,7 @@ def r_llm_rises(context: AssetCheckExecutionContext, storage: Storage) -> AssetC
                             metadata={"executions": MetadataValue.json(results)})
 
 
-def _materialized_partitions(context, key) -> list[str]:
-    """The partitions this check run is about (the run's partition, or every materialized one)."""
-    tags = context.run.tags if context.run else {}
-    if "dagster/partition" in tags:
-        return [tags["dagster/partition"]]
-    return sorted(context.instance.get_materialized_partitions(key))
-
-
 def _load_reply(plan_dir: str) -> PlannerReply:
-    from pathlib import Path
-
     data = json.loads((Path(plan_dir) / PLAN_FILE).read_text())
     return PlannerReply.model_validate(data["reply"])
 

@@ -8,6 +8,7 @@ from dagster import AssetExecutionContext, Config, DataVersion, MaterializeResul
 from pydantic import Field
 
 from assets_defs.code_version import code_version_of
+from assets_defs.lineage import latest_path
 from assets_defs.pa_dataset import pa_dataset
 from assets_defs.resources import Storage
 from maptca.rag.database import ENTRIES_FILE, KEYS_FILE, RagIndex, build_entries
@@ -23,15 +24,6 @@ class DRagConfig(Config):
 
     model_path: str | None = Field(default=None, description="local sentence-transformers model folder")
     device: str = Field(default="cpu", description="torch device for the embedder, e.g. 'cuda'")
-
-
-def latest_path(context, key) -> str:
-    """The ``path`` metadata of the latest materialization of asset `key` (its artifact folder)."""
-    record = context.instance.get_latest_materialization_event(key)
-    meta = record.asset_materialization.metadata if record and record.asset_materialization else {}
-    if "path" not in meta:
-        raise FileNotFoundError(f"asset {key.to_user_string()!r} has no materialization with a path yet")
-    return str(meta["path"].value)
 
 
 @asset(code_version=D_RAG_CODE_VERSION, group_name="planner", kinds={"pyarrow"}, deps=[pa_dataset])

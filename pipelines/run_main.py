@@ -14,6 +14,7 @@ The runs show up in the Dagster UI (``make dev``) because both use the same $DAG
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import os
@@ -56,13 +57,15 @@ def config_hashes(config: dict[str, Any], storage: Storage) -> dict[str, str]:
     return out
 
 
+@functools.cache   # derived from ALL_ASSETS, which is fixed at import: computed once, read everywhere
 def _assets_by_key() -> dict[AssetKey, Any]:
     return {k: a for a in ALL_ASSETS for k in a.keys}
 
 
-def _upstream(key: AssetKey) -> list[AssetKey]:
+@functools.cache
+def _upstream(key: AssetKey) -> tuple[AssetKey, ...]:
     spec = next(s for s in _assets_by_key()[key].specs if s.key == key)
-    return [d.asset_key for d in spec.deps]
+    return tuple(d.asset_key for d in spec.deps)
 
 
 def stages() -> list[tuple[bool, list[AssetKey]]]:

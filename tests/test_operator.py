@@ -1,6 +1,5 @@
 """The scripted operator performs whole LH tasks through the task-space layer and records them."""
 
-import numpy as np
 import pytest
 
 from maptca.sim.env import BimanualEnv, EnvConfig

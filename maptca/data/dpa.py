@@ -227,10 +227,15 @@ def read_dpa_meta(root: str | Path) -> tuple[dict, list[dict]]:
     return json.loads(meta_path.read_text()), pq.read_table(ep_path).to_pylist()
 
 
-def load_dpa(root: str | Path, repo_id: str | None = None):
-    """The DPA at `root` as a ``LeRobotDataset`` (offline)."""
+def load_lerobot(root: str | Path, repo_id: str | None = None):
+    """The LeRobot dataset at `root`, offline (`repo_id` is only a label; default from the folder name)."""
     ensure_torchvision_importable()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    return LeRobotDataset(repo_id or f"local/{Path(root).name}", root=Path(root))
+
+
+def load_dpa(root: str | Path, repo_id: str | None = None):
+    """The DPA at `root` as a ``LeRobotDataset`` (offline)."""
     meta, _ = read_dpa_meta(root)
-    return LeRobotDataset(repo_id or meta["repo_id"], root=Path(root))
+    return load_lerobot(root, repo_id or meta["repo_id"])

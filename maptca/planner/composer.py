@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 from maptca.planner.request import PlanRequest
 from maptca.planner.schedule import finish_times
-from maptca.planner.schema import Goal, PlannerReply, PlanStep, RewardTerm
+from maptca.planner.schema import PlannerReply, PlanStep
 from maptca.planner.rewards_default import default_reward_terms
 
 GENERIC_PLURAL = re.compile(r"\b(two|both|all|them|objects|items|fruits|things)\b", re.IGNORECASE)
@@ -69,13 +69,15 @@ class Composer:
         return found[-1] if found else None
 
     def _mentioned(self, clause: str) -> list[str]:
+        """The scene bodies the clause names, in the order it first names them."""
         low = clause.lower()
-        found = [(m.start(), b) for b, o in self.objects.items() for m in re.finditer(rf"\b{re.escape(o['name'])}\b", low)]
-        return [b for _, b in sorted(found)]
+        found = sorted((m.start(), b) for b, o in self.objects.items()
+                       for m in re.finditer(rf"\b{re.escape(o['name'])}\b", low))
+        return list(dict.fromkeys(b for _, b in found))
 
     def _objects_in(self, clause: str, pa: str, last: list[str], target: str | None) -> list[str]:
         low = clause.lower()
-        named = [b for b, o in self.objects.items() if re.search(rf"\b{re.escape(o['name'])}\b", low) and b != target]
+        named = [b for b in self._mentioned(clause) if b != target]
         if pa == "tilt":
             return [b for b in self.objects if b == "kettle"] or named[:1]
         if pa in ("push", "pull"):

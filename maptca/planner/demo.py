@@ -184,7 +184,6 @@ class RetargetingOperator(ScriptedOperator):
             mujoco.mju_mulQuat(quat, dq, self.layer.quat[arm])
             self.trigger[arm] = float(c[6])
             yield pos, quat, float(c[6])
-            self.env.pred.refresh()
         if step.pa in TRACKED:
             # closed loop on the demo's end state: re-aim until the point is where the demo's was
             for _ in range(4):

@@ -10,6 +10,14 @@ from maptca.sim.env import BimanualEnv, EnvConfig
 from maptca.teleop.scripted import ScriptedOperator
 
 
+def reward_rises(rewards: np.ndarray) -> tuple[bool, float, float]:
+    """(mean of the last tenth > mean of the first tenth, those two means) of a reward sequence."""
+    r = np.asarray(rewards, dtype=float)
+    tenth = max(1, len(r) // 10)
+    first, last = float(r[:tenth].mean()), float(r[-tenth:].mean())
+    return last > first, first, last
+
+
 def reward_along_execution(task: str, objects: tuple[str, ...], reply: PlannerReply, seed: int = 0) -> dict:
     """Runs the plan's steps with the scripted operator on a randomised scene and records R_LLM at every step.
 
@@ -19,23 +27,12 @@ def reward_along_execution(task: str, objects: tuple[str, ...], reply: PlannerRe
     steps = to_pa_steps(reply)
     env = BimanualEnv(EnvConfig(task=task, objects=objects, action_mode="task"), plan=steps)
     try:
-        reward = RewardLLM(reply, env.model)
-        env.reward_fn = reward
+        env.reward_fn = RewardLLM(reply, env.model)
         env.reset(seed=seed)
-        rewards: list[float] = []
-        op = ScriptedOperator(env)
-        step = op._step
-
-        def recording_step(targets):
-            step(targets)
-            rewards.append(reward(env)[0])
-
-        op._step = recording_step
-        episode = op.run_steps(steps, record=False)
-        r = np.asarray(rewards)
-        tenth = max(1, len(r) // 10)
-        return {"rewards": r.round(4).tolist(), "pa_success": episode.pa_results,
-                "success": bool(episode.success), "rises": bool(r[-tenth:].mean() > r[:tenth].mean()),
-                "first": float(r[:tenth].mean()), "last": float(r[-tenth:].mean()), "steps": len(r)}
+        episode = ScriptedOperator(env).run_steps(steps)   # each recorded frame holds the step's reward
+        r = np.array([f["reward"] for f in episode.frames])
+        rises, first, last = reward_rises(r)
+        return {"rewards": r.round(4).tolist(), "pa_success": episode.pa_results, "success": bool(episode.success),
+                "rises": rises, "first": first, "last": last, "steps": len(r)}
     finally:
         env.close()

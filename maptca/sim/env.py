@@ -163,6 +163,7 @@ class BimanualEnv(gym.Env):
         mujoco.mj_step(m, d, nstep=50)
         self.layer.reset(q)
         self.pred.record_rest()
+        self.pred.refresh()
         self.steps = 0
         self.pa_done = {s.key: False for s in self.plan}
         return self._obs(), self._info({})
@@ -172,6 +173,7 @@ class BimanualEnv(gym.Env):
         if self.config.action_mode == "task":
             a = self.layer.command(a)
         self.apply_joint_targets(a)   # MuJoCo clamps the targets to the actuators' ctrlrange
+        self.pred.refresh()           # predicates (rewards, PA tracking, the operator's checks) see this state
         self.steps += 1
         reward, terms = (0.0, {}) if self.reward_fn is None else self.reward_fn(self)
         info = self._info(terms)
@@ -209,7 +211,6 @@ class BimanualEnv(gym.Env):
     def _info(self, terms: dict[str, float]) -> dict:
         info = {"reward_terms": terms, "delay_substeps": self.delay}
         if self.config.track_pa:
-            self.pred.refresh()
             # a step latches as done only in plan order (after its arm's previous step and its `after` steps), so
             # only the steps that are ready and not yet done are evaluated: the frontier of the plan
             now: dict[str, bool] = {}

@@ -17,7 +17,7 @@ import numpy as np
 
 from maptca.sim.geometry import palm_down_quat
 from maptca.sim.objects import ObjectSpec
-from maptca.sim.robot import HAND_JOINTS, HAND_OPEN
+from maptca.sim.robot import HAND_JOINTS
 
 PALM_FACE = -0.02          # x of the palm face in the palm frame (palm faces -x)
 SITE_IN_PALM = np.array([-0.058, 0.0, 0.012])   # the grasp site (robot_models/generate.py)

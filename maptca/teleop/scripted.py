@@ -25,7 +25,7 @@ from maptca.sim.plans import PAStep, reference_plan
 from maptca.sim.predicates import REST_SPEED
 from maptca.sim.robot import ARMS, HAND_CLOSED, HAND_OPEN, HOME_ARM, check_arm
 from maptca.sim.targets import POUR_HEIGHT
-from maptca.sim.task_space import CMD_PER_ARM, MAX_DPOS
+from maptca.sim.task_space import CMD_PER_ARM
 from maptca.teleop.grasp import GraspPlan, plan_grasp, thumb_joints_for
 
 Target = tuple[np.ndarray, np.ndarray, float]   # site position, orientation, trigger closure
@@ -433,8 +433,7 @@ class ScriptedOperator:
                 while current[arm] is not None and tgt is None:
                     s, gen, first = current[arm]
                     tgt = next(gen, None)
-                    if tgt is None:   # skill finished: judge it now
-                        env.pred.refresh()
+                    if tgt is None:   # skill finished: judge it now (the env refreshed its predicates)
                         ep.pa_results[s.key] = env.pred.check(s.pa, s.arm, s.body, s.target)
                         ep.pa_spans[s.key] = (first, max(first, len(ep.frames) - 1))
                         done.add(s.key)
@@ -446,7 +445,6 @@ class ScriptedOperator:
             self._step(targets)
             if self.episode is not None:
                 # the sparse reward of each running PA: its predicate on the state this step produced
-                env.pred.refresh()
                 self.episode.frames[-1]["checks"] = {
                     s.key: env.pred.check(s.pa, s.arm, s.body, s.target)
                     for s, _, _ in (current[a] for a in ARMS if current[a] is not None)}
