@@ -12,9 +12,10 @@ from assets_defs.planner import lh_plan, lh_plan_valid, r_llm, r_llm_rises
 from assets_defs.rag import d_rag
 from assets_defs.resources import Storage
 from assets_defs.scene import scene
+from assets_defs.training import bc_checkpoint, dappo_checkpoint
 
-ALL_ASSETS = [scene, pa_dataset, d_rag, lh_plan, r_llm, lh_demo]
+ALL_ASSETS = [scene, pa_dataset, d_rag, lh_plan, r_llm, lh_demo, bc_checkpoint, dappo_checkpoint]
 ALL_CHECKS = [pa_dataset_integrity, lh_plan_valid, r_llm_rises, lh_demo_sound, lh_demo_success_rate]
 
-__all__ = ["ALL_ASSETS", "ALL_CHECKS", "Storage", "d_rag", "lh_demo", "lh_demo_sound", "lh_demo_success_rate", "lh_plan", "lh_plan_valid", "pa_dataset",
+__all__ = ["ALL_ASSETS", "ALL_CHECKS", "Storage", "bc_checkpoint", "d_rag", "dappo_checkpoint", "lh_demo", "lh_demo_sound", "lh_demo_success_rate", "lh_plan", "lh_plan_valid", "pa_dataset",
            "pa_dataset_integrity", "r_llm", "r_llm_rises", "scene", "variant_partitions"]

@@ -14,13 +14,31 @@ import copy
 from typing import Any
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # one recording round: every (PA, arm) demonstrated about once; a few seconds of simulation
-    "smoke": {"ops": {"pa_dataset": {"config": {"rounds": 1, "rrd_episodes_per_pa": 1}},
-                      "lh_demo": {"config": {"demos": 1, "max_tries": 8}}}},
-    # enough demos per PA and arm for retrieval and LH-demo synthesis, about a minute here
-    "default": {"ops": {"pa_dataset": {"config": {"rounds": 6}}, "lh_demo": {"config": {"demos": 4, "max_tries": 16}}}},
-    "paper": {"ops": {"pa_dataset": {"config": {"rounds": 50, "workers": 8}},
-                      "lh_demo": {"config": {"demos": 50, "max_tries": 200}}}},
+    # one recording round, one LH demo, a tiny policy trained for a moment: proves the graph, not the numbers
+    "smoke": {"ops": {
+        "pa_dataset": {"config": {"rounds": 1, "rrd_episodes_per_pa": 1}},
+        "lh_demo": {"config": {"demos": 1, "max_tries": 8}},
+        "bc_checkpoint": {"config": {"epochs": 2, "window": 2, "d_model": 32, "eval_episodes": 1, "eval_envs": 1,
+                                     "val_fraction": 0.0}},
+        "dappo_checkpoint": {"config": {"iterations": 1, "num_envs": 2, "rollout_steps": 24, "minibatch_size": 24,
+                                        "eval_episodes": 1}},
+    }},
+    # every asset real at laptop size: enough demos per PA for retrieval and synthesis, 16 LH demos per task,
+    # BC to convergence, a few DA-PPO iterations on both cores, 25 evaluation episodes as in the paper
+    "default": {"ops": {
+        "pa_dataset": {"config": {"rounds": 6}},
+        "lh_demo": {"config": {"demos": 16, "max_tries": 40}},
+        "bc_checkpoint": {"config": {"epochs": 30, "eval_episodes": 25}},
+        "dappo_checkpoint": {"config": {"iterations": 6, "num_envs": 8, "eval_episodes": 25}},
+    }},
+    # the paper's scale: 500 parallel envs (a GPU box: add --set dappo_checkpoint.device=cuda), 50 LH demos
+    "paper": {"ops": {
+        "pa_dataset": {"config": {"rounds": 50, "workers": 8}},
+        "lh_demo": {"config": {"demos": 50, "max_tries": 200}},
+        "bc_checkpoint": {"config": {"epochs": 100, "d_model": 128, "window": 8, "eval_episodes": 25}},
+        "dappo_checkpoint": {"config": {"iterations": 500, "num_envs": 500, "num_workers": 16, "eval_episodes": 25,
+                                        "minibatch_size": 4096}},
+    }},
 }
 
 

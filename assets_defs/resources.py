@@ -15,10 +15,19 @@ class Storage(ConfigurableResource):
     Attributes:
         root: folder for all artifacts; relative paths are taken from the working directory.
         datasets_root: folder for LeRobot datasets (``datasets/`` of the project by default).
+        mlflow_uri: MLflow tracking URI (e.g. ``http://mlflow:5000``); empty: a local sqlite store.
     """
 
     root: str = "outputs"
     datasets_root: str = "datasets"
+    mlflow_uri: str = ""
+
+    def tracker(self, partition: str):
+        """The MLflow tracker for one LH task partition (experiment ``maptca/<partition>``); `mlflow_uri` empty:
+        the local sqlite store under ``root/mlflow``."""
+        from maptca.tracking import Tracker
+
+        return Tracker(root=self.path("mlflow"), experiment=f"maptca/{partition}", uri=self.mlflow_uri)
 
     def dataset_path(self, repo_id: str) -> Path:
         """Where the LeRobot dataset `repo_id` lives: ``datasets_root/repo_id`` (lerobot's own layout)."""

@@ -148,19 +148,15 @@ class RetargetingOperator(ScriptedOperator):
         start_p = new_ref + turn @ (hand_p - demo_ref)
         start_q = mat_to_quat(turn @ quat_to_mat(hand_q))
         cmds = self.source.command[frames, k * CMD_PER_ARM:(k + 1) * CMD_PER_ARM]
+        plan = self.pa_preset(step)
         if step.pa == "grasp":
             # a demo of another object: the device's grasp preset for *this* one says where the hand closes, so
             # the demo is shifted sideways to be over that point when its fingers start to close
-            plan = self.grasp_preset(arm, step.body)
             j = int(np.argmax(cmds[:, 6] >= CLOSING))
             closing_p, _ = self.source.hand_pose(row, arm, first + j)
             shift = plan.site_pos - (new_ref + turn @ (closing_p - demo_ref))
             if row["object"] != obj:   # a demo of this very object already closes in the right place
                 start_p = start_p + np.array([shift[0], shift[1], 0.0])   # heights: the demo's own
-        elif step.pa == "pull":
-            self.hook_preset(arm)
-        elif step.pa == "push" and step.body not in self.slot_objects and step.body != "cup":
-            self.layer.reset_synergy(arm)
         if step.pa == "release" and self.env.pred.held(arm, step.body):
             # the move before it already put the object where the demo's hung: let go from right here
             start_p, start_q = self.layer.pos[arm].copy(), self.layer.quat[arm].copy()
@@ -220,6 +216,9 @@ class LHDemo:
     reward: np.ndarray          # (T,) R_LLM
     r_dist: np.ndarray          # (T,) the R_dist part of R_LLM
     step_index: np.ndarray      # (T, 2) the plan step each arm performs (index into the plan; -1: none)
+    progress: np.ndarray        # (T, S, 3) R_LLM(o_t) per plan step at s_t (RewardLLM.progress): what the policy sees
+    reward_now: np.ndarray      # (T,) R_LLM(o_t) at s_t (before the step; `reward` is after it)
+    target_pose: np.ndarray     # (T, 2, 7) per arm the task-space layer's target (position, quaternion) after the step
 
 
 def synthesize(task: str, objects: tuple[str, ...], reply: PlannerReply, source: DPASource, seed: int) -> LHDemo:
@@ -227,10 +226,15 @@ def synthesize(task: str, objects: tuple[str, ...], reply: PlannerReply, source:
     steps = to_pa_steps(reply)
     env = BimanualEnv(EnvConfig(task=task, objects=objects, action_mode="task"), plan=steps)
     try:
-        env.reward_fn = RewardLLM(reply, env.model)
+        reward_fn = env.reward_fn = RewardLLM(reply, env.model)
         env.reset(seed=seed)
         op = RetargetingOperator(env, source, np.random.default_rng(seed))
+        # the plan's state as the policy will see it online, taken at s_t before each step
+        op.frame_extras = lambda: {"progress": reward_fn.progress(env.data, env.pa_done),
+                                   "reward_now": reward_fn.evaluate(env.data, env.pa_done)[0],
+                                   "layer_pose": _layer_pose(env.layer)}
         ep = op.run_steps(steps, max_steps=2500)
+        final_pose = _layer_pose(env.layer)
     finally:
         env.close()
     index = {s.key: i for i, s in enumerate(steps)}
@@ -243,4 +247,12 @@ def synthesize(task: str, objects: tuple[str, ...], reply: PlannerReply, source:
                   environment_state=np.stack([f["environment_state"] for f in ep.frames]),
                   action=np.stack([f["action"] for f in ep.frames]), command=np.stack([f["command"] for f in ep.frames]),
                   reward=np.array([f["reward"] for f in ep.frames]),
-                  r_dist=np.array([f["reward_terms"].get("r_dist", 0.0) for f in ep.frames]), step_index=labels)
+                  r_dist=np.array([f["reward_terms"].get("r_dist", 0.0) for f in ep.frames]), step_index=labels,
+                  progress=np.stack([f["progress"] for f in ep.frames]),
+                  reward_now=np.array([f["reward_now"] for f in ep.frames]),
+                  # the target after step t is the one before step t + 1
+                  target_pose=np.stack([f["layer_pose"] for f in ep.frames[1:]] + [final_pose]))
+
+
+def _layer_pose(layer) -> np.ndarray:
+    return np.stack([np.concatenate([layer.pos[arm], layer.quat[arm]]) for arm in ARMS])

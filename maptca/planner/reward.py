@@ -114,6 +114,24 @@ class RewardLLM:
                       "collisions": float(collisions), "joints_at_limit": float(at_limit)})
         return r_dist + r_align + r_success - p_pen, terms
 
+    def progress(self, data: mujoco.MjData, done: dict[str, bool]) -> np.ndarray:
+        """R_LLM(o_t) per plan step, the policy's view of the plan's state: (S, 3) rows of
+        [done, active (next for its arm, waits met), its shaped term R_dist + R_align (0 unless active)]."""
+        out = np.zeros((len(self.terms), 3))
+        for i, t in enumerate(self.terms):
+            if done.get(t.key, False):
+                out[i, 0] = 1.0
+                continue
+            if not all(done.get(w, False) for w in t.waits):
+                continue
+            d = float(np.linalg.norm(data.site_xpos[self.site[t.arm]] - self.goal(t, data)))
+            shaped = t.spec.w_dist * (1.0 - np.tanh(d / t.spec.dist_scale))
+            if t.spec.goal_tilt_deg is not None and t.spec.w_align > 0:
+                err = abs(tilt_of(data.xquat[t.obj_id]) - np.deg2rad(t.spec.goal_tilt_deg))
+                shaped += t.spec.w_align * (1.0 - err / np.pi)
+            out[i, 1:] = 1.0, shaped
+        return out
+
     def _collisions(self, data: mujoco.MjData) -> int:
         n = 0
         for i in range(data.ncon):

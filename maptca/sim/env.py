@@ -200,6 +200,13 @@ class BimanualEnv(gym.Env):
             self._renderer.close()
             self._renderer = None
 
+    def active_step(self, arm: str) -> PAStep | None:
+        """The plan step `arm` is on: its first step not yet done, if the steps it waits for are done."""
+        step = next((s for s in self.plan if s.arm == arm and not self.pa_done.get(s.key, False)), None)
+        if step is None or not all(self.pa_done.get(k, False) for k in self._waits_for[step.key]):
+            return None
+        return step
+
     # --- observation and info ----------------------------------------------------------------------------
     def _obs(self) -> dict[str, np.ndarray]:
         d, r = self.data, self.h.robot

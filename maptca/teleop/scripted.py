@@ -45,7 +45,7 @@ MOVABLE_CONTAINERS = ("drawer", "tray")
 # bodies grasped by a handle bar (site "{body}_handle"): bar half extents, and the depth of the surface below
 # the bar that the thumb must clear (None: the table)
 HANDLES = {"kettle": ((0.011, 0.045, 0.011), 0.055), "cup": ((0.007, 0.02, 0.016), None)}
-DROP_OFFSETS = {"bowl": (0.0, 0.025), "drawer": (0.0, 0.06), "tray": (-0.01, 0.055)}
+DROP_OFFSETS = {"bowl": (0.0, 0.035), "drawer": (0.0, 0.06), "tray": (-0.01, 0.055)}
 
 
 @dataclass
@@ -170,6 +170,18 @@ class ScriptedOperator:
         self.layer.set_synergy(arm, PRE_SYNERGY, np.stack([HAND_OPEN, plan.hand_pre, plan.hand_fingers,
                                                            plan.hand_closed]))
         return plan
+
+    def pa_preset(self, step: PAStep) -> GraspPlan | None:
+        """The hand preset the device selects when an arm starts `step` (returns the grasp plan for a grasp):
+        a grasp gets the object's grasp synergy, a pull the hook, a push of the drawer or the tray the plain fist;
+        every other PA keeps the hand's current preset (a held object stays held the same way)."""
+        if step.pa == "grasp":
+            return self.grasp_preset(step.arm, step.body)
+        if step.pa == "pull":
+            self.hook_preset(step.arm)
+        elif step.pa == "push" and step.body not in self.slot_objects and step.body != "cup":
+            self.layer.reset_synergy(step.arm)
+        return None
 
     def hook_preset(self, arm: str) -> None:
         """The pull preset: the fingers curl part-way into a hook, the thumb tucked under the palm."""

@@ -1,0 +1,164 @@
+"""The training assets: ``bc_checkpoint`` (behavior cloning on LH_demo) and ``dappo_checkpoint`` (DA-PPO on
+R_LLM from the BC weights), one per scene variant, each one MLflow run."""
+
+# No `from __future__ import annotations` here: Dagster checks the `context` annotation at definition time.
+import base64
+from pathlib import Path
+
+from dagster import AssetExecutionContext, Config, MaterializeResult, MetadataValue, asset
+from pydantic import Field, field_validator
+
+from assets_defs.code_version import code_version_of
+from assets_defs.lh_demo import lh_demo
+from assets_defs.partitions import variant_partitions
+from assets_defs.planner import _load_reply, lh_plan, r_llm
+from assets_defs.resources import Storage
+from maptca.sim.tasks import variant
+
+POLICY_MODULES = ("maptca.policy.tca", "maptca.policy.config", "maptca.policy.features", "maptca.policy.action",
+                  "maptca.policy.runtime", "maptca.train.demos", "maptca.train.build", "maptca.train.losses",
+                  "maptca.train.checkpoint", "maptca.train.stages", "maptca.eval.rollout", "maptca.tracking")
+BC_CODE_VERSION = code_version_of(*POLICY_MODULES, "maptca.train.bc")
+DAPPO_CODE_VERSION = code_version_of(*POLICY_MODULES, "maptca.train.dappo", "maptca.sim.vector")
+
+
+def _device(v: str) -> str:
+    import torch
+
+    try:
+        dev = torch.device(v)
+    except RuntimeError:
+        raise ValueError(f"device must be a torch device such as 'cpu' or 'cuda:0'; got {v!r}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {v!r} asked for, but this machine has no CUDA device")
+    return v
+
+
+class BCCheckpointConfig(Config):
+    """Behavior cloning on LH_demo, the TCA sizes, and the quick evaluation of the checkpoint."""
+
+    epochs: int = Field(default=30, ge=1)
+    batch_size: int = Field(default=256, ge=1)
+    lr: float = Field(default=3e-4, gt=0)
+    obs_noise: float = Field(default=0.2, ge=0, description="VA input noise, in feature stds")
+    val_fraction: float = Field(default=0.2, ge=0, lt=1, description="held-out share of the LH demos")
+    horizon_factor: float = Field(default=1.5, ge=1, description="episode horizon = this x the longest LH demo")
+    window: int = Field(default=4, ge=1, description="VA frames the LH context encoder sees")
+    d_model: int = Field(default=64, ge=8)
+    n_heads: int = Field(default=4, ge=1)
+    eval_episodes: int = Field(default=8, ge=1, description="quick evaluation episodes of the checkpoint")
+    eval_seed: int = Field(default=10_000, description="first seed of the evaluation episodes")
+    eval_envs: int = Field(default=8, ge=1)
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = Field(default=2, ge=1)
+
+    @field_validator("device")
+    @classmethod
+    def _check_device(cls, v: str) -> str:
+        return _device(v)
+
+
+class DAPPOCheckpointConfig(Config):
+    """DA-PPO fine-tuning from the BC weights, and the quick evaluation of the checkpoint."""
+
+    iterations: int = Field(default=6, ge=1)
+    num_envs: int = Field(default=8, ge=1, description="parallel envs (the paper: 500 on a GPU)")
+    num_workers: int = Field(default=2, ge=0, description="env processes, this one included")
+    rollout_steps: int = Field(default=0, ge=0, description="steps per env per iteration; 0: the episode horizon")
+    lr: float = Field(default=1e-4, gt=0)
+    update_epochs: int = Field(default=2, ge=1)
+    minibatch_size: int = Field(default=512, ge=1)
+    demo_lambda: float = Field(default=0.5, ge=0, description="lambda of eq. (5)")
+    demo_decay: float = Field(default=0.9, ge=0, le=1)
+    reward_scale: float = Field(default=0.1, gt=0)
+    eval_episodes: int = Field(default=8, ge=1)
+    eval_seed: int = Field(default=10_000)
+    seed: int = 0
+    device: str = "cpu"
+
+    @field_validator("device")
+    @classmethod
+    def _check_device(cls, v: str) -> str:
+        return _device(v)
+
+
+def _task_data(storage: Storage, partition: str, horizon_factor: float = 1.0, horizon: int | None = None):
+    """The partition's plan and LH_demo; the horizon given, or `horizon_factor` x the longest demo."""
+    from maptca.train.stages import TaskData, demo_horizon
+
+    task, objects = variant(partition)
+    root = storage.dataset_path(f"maptca/lh_demo_{partition}")
+    return TaskData(partition, task, tuple(objects), _load_reply(str(storage.path("planner", partition))), root,
+                    horizon or demo_horizon(root, horizon_factor))
+
+
+def _tags(context: AssetExecutionContext, method: str, code_version: str) -> dict[str, str]:
+    return {"dagster_run_id": context.run.run_id, "asset": context.asset_key.to_user_string(),
+            "partition": context.partition_key, "method": method, "code_version": code_version}
+
+
+def _metadata(summary: dict, out: Path) -> dict:
+    ev = summary["eval"]
+    rows = ["| plan step | success |", "|---|---|"] + [f"| {k} | {v:.2f} |" for k, v in ev["pa_success"].items()]
+    png = (out / "curves.png").read_bytes()
+    return {
+        "path": MetadataValue.path(str(out)),
+        "mlflow_run_id": summary["mlflow_run_id"],
+        "final_losses": MetadataValue.json({k: round(v, 5) for k, v in summary["final"].items() if k.startswith("losses/")}),
+        "eval_average_pa_success": round(ev["average_pa_success"], 3),
+        "eval_task_success": round(ev["task_success"], 3),
+        "eval_episodes": ev["episodes"],
+        "pa_success": MetadataValue.md("\n".join(rows)),
+        "training_curves": MetadataValue.md(f"![curves](data:image/png;base64,{base64.b64encode(png).decode()})"),
+    }
+
+
+@asset(partitions_def=variant_partitions, code_version=BC_CODE_VERSION, group_name="policy",
+       kinds={"pytorch", "mlflow"}, deps=[lh_demo, lh_plan, r_llm])
+def bc_checkpoint(context: AssetExecutionContext, config: BCCheckpointConfig, storage: Storage) -> MaterializeResult:
+    """The TCA policy after behavior cloning on LH_demo (offline phase), with its held-out loss and PA success."""
+    from maptca.rag.embedder import Embedder
+    from maptca.train.bc import BCConfig
+    from maptca.train.stages import run_bc_stage
+
+    partition = context.partition_key
+    data = _task_data(storage, partition, config.horizon_factor)
+    bc = BCConfig(epochs=config.epochs, batch_size=config.batch_size, lr=config.lr, obs_noise=config.obs_noise,
+                  seed=config.seed, device=config.device, threads=config.threads)
+    sizes = {"window": config.window, "d_model": config.d_model, "n_heads": config.n_heads}
+    out = storage.path("bc_checkpoint", partition)
+    summary = run_bc_stage(data, sizes, bc, config.val_fraction, out, storage.path("work", "bc_checkpoint", partition),
+                           storage.tracker(partition), _tags(context, "MAP-TCA/bc", BC_CODE_VERSION),
+                           config.eval_episodes, config.eval_seed, Embedder(), num_envs=config.eval_envs,
+                           on_epoch_end=lambda e: context.log.info(f"BC epoch {e}/{config.epochs}"))
+    context.log.info(f"BC {partition}: val loss {summary['final']['losses/bc_val_loss']:.4f}, "
+                     f"PA success {summary['eval']['average_pa_success']:.2f}")
+    return MaterializeResult(metadata=_metadata(summary, out))
+
+
+@asset(partitions_def=variant_partitions, code_version=DAPPO_CODE_VERSION, group_name="policy",
+       kinds={"pytorch", "mlflow"}, deps=[bc_checkpoint, r_llm])
+def dappo_checkpoint(context: AssetExecutionContext, config: DAPPOCheckpointConfig,
+                     storage: Storage) -> MaterializeResult:
+    """The TCA policy fine-tuned online with DA-PPO on R_LLM in parallel envs, from the BC weights."""
+    from maptca.train.checkpoint import load_policy
+    from maptca.train.dappo import DAPPOConfig
+    from maptca.train.stages import POLICY_FILE, run_dappo_stage
+
+    partition = context.partition_key
+    bc_dir = storage.path("bc_checkpoint", partition)
+    _, meta = load_policy(bc_dir / POLICY_FILE)
+    data = _task_data(storage, partition, horizon=int(meta["horizon"]))   # the time scale the policy learned
+    ppo = DAPPOConfig(iterations=config.iterations, num_envs=config.num_envs, num_workers=config.num_workers,
+                      rollout_steps=config.rollout_steps, lr=config.lr, update_epochs=config.update_epochs,
+                      minibatch_size=config.minibatch_size, demo_lambda=config.demo_lambda,
+                      demo_decay=config.demo_decay, reward_scale=config.reward_scale, seed=config.seed,
+                      device=config.device)
+    out = storage.path("dappo_checkpoint", partition)
+    summary = run_dappo_stage(data, bc_dir, ppo, out, storage.path("work", "dappo_checkpoint", partition),
+                              storage.tracker(partition), _tags(context, "MAP-TCA", DAPPO_CODE_VERSION),
+                              config.eval_episodes, config.eval_seed,
+                              on_iteration_end=lambda i: context.log.info(f"DA-PPO iteration {i}/{config.iterations}"))
+    context.log.info(f"DA-PPO {partition}: PA success {summary['eval']['average_pa_success']:.2f}")
+    return MaterializeResult(metadata=_metadata(summary, out))

@@ -1,0 +1,96 @@
+"""Closed-loop evaluation of a TCA policy: one episode per seed, many envs in parallel, success of every plan
+step counted by the env's own predicates (a step counts once it latched in plan order)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from maptca.policy.features import WindowBuffer
+from maptca.policy.runtime import PolicyEnvSpec
+from maptca.policy.tca import TCAPolicy
+from maptca.sim.vector import VectorEnv
+
+
+@dataclass
+class EvalResult:
+    """Per episode (one per seed): which plan steps succeeded, the return and the length."""
+
+    plan_keys: list[str]        # "arm/pa/object", plan order
+    seeds: list[int]
+    done: np.ndarray            # (episodes, S) bool
+    returns: np.ndarray         # (episodes,)
+    lengths: np.ndarray         # (episodes,)
+
+    @property
+    def episodes(self) -> int:
+        return len(self.seeds)
+
+    def pa_success(self) -> dict[str, float]:
+        return {k: float(self.done[:, i].mean()) for i, k in enumerate(self.plan_keys)}
+
+    def average_pa_success(self) -> float:
+        """The paper's metric: the mean over the task's PAs of their success rates."""
+        return float(self.done.mean())
+
+    def task_success(self) -> float:
+        return float(self.done.all(axis=1).mean())
+
+
+@torch.inference_mode()
+def evaluate_policy(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int], num_envs: int = 8,
+                    num_workers: int | None = None, deterministic: bool = True, progress: bool = True) -> EvalResult:
+    """Runs one episode per seed (the Gaussian's mean when `deterministic`), `num_envs` at a time."""
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("evaluate_policy needs at least one seed")
+    policy.eval()
+    device = next(policy.parameters()).device
+    gen = torch.Generator().manual_seed(0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)   # the other core steps the worker's envs
+    try:
+        return _run(policy, spec, seeds, num_envs, num_workers, deterministic, progress, device, gen)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(policy, spec, seeds, num_envs, num_workers, deterministic, progress, device, gen) -> EvalResult:
+    n = min(num_envs, len(seeds))
+    num_workers = None if num_workers is None else min(num_workers, n)
+    done_rows, returns, lengths, keys = [], [], [], None
+    with VectorEnv(spec, n, num_workers) as venv:
+        batches = range(0, len(seeds), n)
+        for b in tqdm(batches, desc="evaluation", leave=False, disable=not progress):
+            batch = seeds[b:b + n]
+            padded = batch + [max(seeds) + 1 + i for i in range(n - len(batch))]   # spare envs: ignored
+            obs, infos = venv.reset(seed=padded)
+            keys = keys or list(infos[0]["pa_done"])
+            win = WindowBuffer(obs["va"], policy.config.window)
+            std = policy.log_std.exp()
+            finished = np.zeros(n, bool)
+            ret, length = np.zeros(n), np.zeros(n, int)
+            final: dict[int, dict] = {}
+            va = win.buf
+            while not finished[:len(batch)].all():
+                mean, _ = policy(torch.tensor(va, device=device), torch.tensor(obs["progress"], device=device),
+                                 torch.tensor(obs["r_now"][:, 0], device=device))
+                action = mean if deterministic else mean + std * torch.randn(mean.shape, generator=gen).to(device)
+                obs, reward, term, trunc, infos = venv.step(policy.env_action(action).cpu().numpy().astype(np.float64))
+                ended = term | trunc
+                live = ~finished
+                ret[live] += reward[live]
+                length[live] += 1
+                for i in np.flatnonzero(ended & live):
+                    final[i] = infos[i]["final_info"]["pa_done"]
+                    finished[i] = True
+                va = win.push(obs["va"], ended)
+            for i in range(len(batch)):
+                done_rows.append([bool(final[i][k]) for k in keys])
+                returns.append(ret[i])
+                lengths.append(length[i])
+    return EvalResult(keys, seeds, np.array(done_rows, bool), np.array(returns), np.array(lengths))

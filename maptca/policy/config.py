@@ -1,0 +1,66 @@
+"""The TCA policy's sizes: one dataclass, validated on construction (LeRobot's config style)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+
+@dataclass
+class TCAConfig:
+    """Sizes of the Temporal-Context Action policy.
+
+    Attributes:
+        va_dim: features of one VA frame (robot state, object poses, hand poses, time), F.
+        action_dim: the action space (20: per arm a target pose and a closure, `maptca.policy.action`).
+        plan_token_dim: static features of one LH_plan token (step text embedding, arm, PA), P.
+        progress_dim: dynamic R_LLM(o_t) features per plan token (done, active, shaped term).
+        demo_token_dim: static features of one LH_demo keyframe token, D.
+        max_plan_steps: plan tokens (padded and masked beyond the plan's length), S.
+        demo_tokens: LH_demo keyframes, K.
+        window: VA frames the LH context encoder attends over, W.
+        d_model, n_heads, ff_dim: transformer width, heads and feed-forward width.
+        lh_layers, pa_layers: self-attention layers of the LH and primitive context encoders.
+        dropout: dropout in every attention block.
+        init_log_std: log std of the Gaussian head before BC sets it from the demos' residuals.
+        use_context: False drops the primitive context (plan and demo): the policy then sees observations only
+            (the DA-MAT baseline's ablation).
+    """
+
+    va_dim: int
+    action_dim: int = 20
+    plan_token_dim: int = 396
+    progress_dim: int = 3
+    demo_token_dim: int = 0
+    max_plan_steps: int = 16
+    demo_tokens: int = 16
+    window: int = 8
+    d_model: int = 64
+    n_heads: int = 4
+    ff_dim: int = 128
+    lh_layers: int = 1
+    pa_layers: int = 1
+    dropout: float = 0.0
+    init_log_std: float = -1.0
+    use_context: bool = True
+
+    def __post_init__(self):
+        positive = ("va_dim", "action_dim", "plan_token_dim", "progress_dim", "max_plan_steps", "demo_tokens",
+                    "window", "d_model", "n_heads", "ff_dim", "lh_layers")
+        for name in positive:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"TCAConfig.{name} must be a positive integer; got {value!r}")
+        for name in ("demo_token_dim", "pa_layers"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 0:
+                raise ValueError(f"TCAConfig.{name} must be a non-negative integer; got {value!r}")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"TCAConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"TCAConfig.dropout must be in [0, 1); got {self.dropout!r}")
+        if self.use_context and self.demo_token_dim < 1:
+            raise ValueError(f"TCAConfig.demo_token_dim must be >= 1 when use_context is set; got "
+                             f"{self.demo_token_dim!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)

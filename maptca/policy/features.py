@@ -1,0 +1,157 @@
+"""What the TCA policy reads, built by the same functions from a recorded LH demo (offline, for BC and the demo
+loss) and from the live env (online, for DA-PPO and evaluation):
+
+- VA frame (F,): every task body's pose, the episode time t / horizon, and per arm a phase clock (steps since
+  its current plan step became active); with ``robot_state`` also the robot's 44 joint positions and
+  velocities, each hand's grasp-site pose by forward kinematics and each body's position relative to each hand.
+  The robot state is off by default: the policy's action is an absolute hand target, and a cloned policy that
+  sees where its hand is learns to copy it ("target = here"), so its hands stall (measured in the README).
+- LH_plan tokens (S, P): per plan step the Sentence-BERT embedding of its language ("grasp the apple with the
+  left hand"), the arm, the PA, as one-hots.
+- plan progress (S, 3): R_LLM(o_t) per step (`RewardLLM.progress`: done, active, shaped term).
+- LH_demo tokens (K, D): K keyframes of one reference demo: its VA frame (normalised), its fraction of steps
+  done and its time; with R_LLM(s_t) at those keyframes beside them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from maptca.data.pa_specs import pa_language
+from maptca.planner.schema import PlannerReply
+from maptca.sim.ik import ArmIK
+from maptca.sim.predicates import PA_NAMES
+from maptca.sim.robot import ARMS, arm_slice
+from maptca.sim.scene import compile_scene
+
+SLOTS = ("obj_a", "obj_b")
+QVEL_SCALE = 0.1   # joint velocities are an order of magnitude larger than positions
+
+
+CLOCK_SCALE = 100.0   # steps: a phase clock of 1.0 is 4 s into a plan step
+
+
+class PhaseClock:
+    """Per arm, the steps since its active plan step changed; fed one progress array (S, 3) per frame, in order."""
+
+    def __init__(self, step_arms: Sequence[str]):
+        self.rows = {arm: [i for i, a in enumerate(step_arms) if a == arm] for arm in ARMS}
+        self.reset()
+
+    def reset(self) -> None:
+        self.active: dict[str, int | None] = {arm: None for arm in ARMS}
+        self.since = {arm: 0 for arm in ARMS}
+
+    def update(self, progress: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(ARMS), np.float32)
+        for k, arm in enumerate(ARMS):
+            idx = next((i for i in self.rows[arm] if progress[i, 1] > 0.5), None)
+            if idx is not None and idx != self.active[arm]:
+                self.active[arm], self.since[arm] = idx, 0
+            else:
+                self.since[arm] += 1
+            out[k] = self.since[arm] / CLOCK_SCALE
+        return out
+
+
+class VAFeatures:
+    """VA frame features of one scene (task and its observed bodies)."""
+
+    def __init__(self, task: str, n_bodies: int, horizon: int, robot_state: bool = False):
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1 step; got {horizon}")
+        self.robot_state = robot_state
+        if robot_state:
+            model = compile_scene(task)
+            self.fk = {arm: ArmIK(model, arm) for arm in ARMS}
+        self.n_bodies, self.horizon = n_bodies, horizon
+        self.dim = 7 * n_bodies + 1 + len(ARMS) + (88 + 2 * 9 + 2 * 3 * n_bodies if robot_state else 0)
+
+    def frame(self, state: np.ndarray, env_state: np.ndarray, t: int, clock: np.ndarray) -> np.ndarray:
+        """(F,) from state (88,) = qpos, qvel of the robot, env_state (7 n,) = body poses, step t, the phase
+        clock (2,)."""
+        parts = [env_state, [t / self.horizon], clock]
+        if self.robot_state:
+            hands, rel = [], []
+            body_pos = env_state.reshape(self.n_bodies, 7)[:, :3]
+            for arm in ARMS:
+                p, R = self.fk[arm].forward(state[arm_slice(arm)])
+                hands += [p, R[:, 0], R[:, 2]]
+                rel.append((body_pos - p).reshape(-1))
+            parts += [state[:44], QVEL_SCALE * state[44:], *hands, *rel]
+        return np.concatenate(parts).astype(np.float32)
+
+    def frames(self, states: np.ndarray, env_states: np.ndarray, progress: np.ndarray,
+               step_arms: Sequence[str]) -> np.ndarray:
+        """(T, F) for one episode's frames (step t = row index; progress (T, S, 3))."""
+        clock = PhaseClock(step_arms)
+        return np.stack([self.frame(s, e, t, clock.update(p))
+                         for t, (s, e, p) in enumerate(zip(states, env_states, progress))])
+
+
+def step_language(reply: PlannerReply, objects: Sequence[str]) -> list[str]:
+    """Each plan step as the DPA's language task, with the scene's object names in the slots."""
+    names = dict(zip(SLOTS, objects))
+    return [pa_language(s.pa, s.arm, names.get(s.object, s.object), s.target) for s in reply.steps]
+
+
+def plan_token_dim(embedding_dim: int) -> int:
+    return embedding_dim + len(ARMS) + len(PA_NAMES)
+
+
+def plan_tokens(reply: PlannerReply, step_embeddings: np.ndarray) -> np.ndarray:
+    """(S, P): the step text embeddings (S, E) with arm and PA one-hots."""
+    if len(step_embeddings) != len(reply.steps):
+        raise ValueError(f"need one embedding per plan step ({len(reply.steps)}); got {len(step_embeddings)}")
+    onehots = np.zeros((len(reply.steps), len(ARMS) + len(PA_NAMES)), np.float32)
+    for i, s in enumerate(reply.steps):
+        onehots[i, ARMS.index(s.arm)] = 1.0
+        onehots[i, len(ARMS) + PA_NAMES.index(s.pa)] = 1.0
+    return np.concatenate([np.asarray(step_embeddings, np.float32), onehots], axis=1)
+
+
+def pad_progress(progress: np.ndarray, max_plan_steps: int) -> np.ndarray:
+    """(..., S, 3) -> (..., max_plan_steps, 3), zero rows past the plan."""
+    S = progress.shape[-2]
+    if S > max_plan_steps:
+        raise ValueError(f"the plan has {S} steps, more than max_plan_steps={max_plan_steps}")
+    pad = [(0, 0)] * (progress.ndim - 2) + [(0, max_plan_steps - S), (0, 0)]
+    return np.pad(progress, pad).astype(np.float32)
+
+
+def demo_tokens(va_normalised: np.ndarray, reward_now: np.ndarray, progress: np.ndarray, k: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """K keyframes of one demo: tokens (K, F + 2) = [VA, fraction of steps done, time fraction], and R_LLM(s_t) (K,)."""
+    T = len(va_normalised)
+    idx = np.linspace(0, T - 1, k).round().astype(int)
+    done = progress[idx, :, 0].mean(axis=1, keepdims=True)
+    time = (idx / max(T - 1, 1))[:, None]
+    return (np.concatenate([va_normalised[idx], done, time], axis=1).astype(np.float32),
+            np.asarray(reward_now, np.float32)[idx])
+
+
+def windows(frames: np.ndarray, window: int) -> np.ndarray:
+    """(T, F) -> (T, W, F): row t holds frames t-W+1 .. t, the episode's first frame repeated before its start."""
+    idx = np.arange(len(frames))[:, None] + np.arange(-window + 1, 1)[None]
+    return frames[np.clip(idx, 0, None)]
+
+
+class WindowBuffer:
+    """The last W VA frames of each of N envs, for acting online (same padding as `windows`)."""
+
+    def __init__(self, first: np.ndarray, window: int):
+        self.buf = np.repeat(np.asarray(first, np.float32)[:, None], window, axis=1)   # (N, W, F)
+
+    def push(self, frames: np.ndarray, reset: np.ndarray) -> np.ndarray:
+        """Appends frames (N, F); envs with reset[i] start over from frames[i]. Returns the windows (N, W, F)."""
+        self.buf = np.roll(self.buf, -1, axis=1)
+        self.buf[:, -1] = frames
+        if np.any(reset):
+            self.buf[reset] = frames[reset][:, None]
+        return self.buf
+
+    def peek_with(self, i: int, frame: np.ndarray) -> np.ndarray:
+        """Env i's window as it would be with `frame` appended (W, F), without changing the buffer."""
+        return np.concatenate([self.buf[i, 1:], np.asarray(frame, np.float32)[None]], axis=0)

@@ -1,0 +1,35 @@
+"""A TCA policy for one LH task, built from its plan and its LH_demo episodes."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from maptca.planner.schema import PlannerReply
+from maptca.policy.config import TCAConfig
+from maptca.policy.features import plan_token_dim, plan_tokens, step_language
+from maptca.policy.tca import TCAPolicy
+from maptca.train.demos import DemoEpisode, build_context
+
+
+def embed_plan(reply: PlannerReply, objects: Sequence[str], embedder) -> np.ndarray:
+    """(S, E) Sentence-BERT embeddings of the plan's steps (an `maptca.rag.embedder.Embedder`)."""
+    return np.asarray(embedder.encode(step_language(reply, objects)), np.float32)
+
+
+def build_policy(episodes: list[DemoEpisode], reply: PlannerReply, step_embeddings: np.ndarray,
+                 sizes: dict | None = None) -> TCAPolicy:
+    """A fresh TCA policy whose context buffers come from `reply` and the first demo episode.
+
+    Args:
+        sizes: `TCAConfig` fields to override (window, d_model, ...); the input dims are set from the data.
+    """
+    sizes = dict(sizes or {})
+    plan = plan_tokens(reply, step_embeddings)
+    probe = TCAConfig(va_dim=episodes[0].va.shape[1], demo_token_dim=1, **sizes)
+    ctx = build_context(episodes, plan, probe.demo_tokens)
+    config = TCAConfig(va_dim=episodes[0].va.shape[1], plan_token_dim=plan_token_dim(step_embeddings.shape[1]),
+                       demo_token_dim=ctx.demo_static.shape[1], **sizes)
+    return TCAPolicy(config, ctx.va_mean, ctx.va_std, ctx.plan_static, ctx.demo_static, ctx.demo_reward,
+                     ctx.action_mean, ctx.action_std)

@@ -1,0 +1,78 @@
+"""Checkpoints: the policy file (config, weights, metadata) and the training state that makes a resumed run
+equal an uninterrupted one (optimizer, step, history, random generators). Every write is atomic: a temp file
+in the same folder, then a rename, so a run killed mid-write leaves the previous checkpoint."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from maptca.policy.config import TCAConfig
+from maptca.policy.tca import TCAPolicy
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file that cannot be read or does not belong to this run."""
+
+
+def save_atomic(payload: dict[str, Any], path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        torch.save(payload, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def load_file(path: str | Path) -> dict[str, Any]:
+    try:
+        return torch.load(Path(path), map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is reported the same way
+        raise CheckpointError(f"checkpoint {str(path)!r} cannot be read ({type(e).__name__}: {e}); it is corrupted "
+                              "or truncated: delete it to start that training over") from None
+
+
+def policy_payload(policy: TCAPolicy, meta: dict[str, Any]) -> dict[str, Any]:
+    return {"format": "maptca.tca/1", "config": policy.config.to_dict(),
+            "state_dict": {k: v.detach().cpu() for k, v in policy.state_dict().items()}, "meta": meta}
+
+
+def save_policy(policy: TCAPolicy, path: str | Path, meta: dict[str, Any]) -> Path:
+    return save_atomic(policy_payload(policy, meta), path)
+
+
+def load_policy(path: str | Path, device: str = "cpu") -> tuple[TCAPolicy, dict[str, Any]]:
+    """A saved policy (weights and context buffers) and its metadata."""
+    payload = load_file(path)
+    if not isinstance(payload, dict) or payload.get("format") != "maptca.tca/1":
+        raise CheckpointError(f"{str(path)!r} is not a TCA policy file (format "
+                              f"{payload.get('format') if isinstance(payload, dict) else type(payload).__name__!r})")
+    policy = TCAPolicy(TCAConfig(**payload["config"]))
+    policy.load_state_dict(payload["state_dict"])
+    return policy.to(device), payload["meta"]
+
+
+def rng_state(generator: torch.Generator) -> dict[str, Any]:
+    return {"generator": generator.get_state(), "torch": torch.get_rng_state()}
+
+
+def set_rng_state(generator: torch.Generator, state: dict[str, Any]) -> None:
+    generator.set_state(state["generator"])
+    torch.set_rng_state(state["torch"])
+
+
+def resume_state(path: str | Path, run_key: str) -> dict[str, Any] | None:
+    """The training state at `path` if it belongs to the run `run_key` (same inputs and config), else None."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    state = load_file(path)
+    if state.get("run_key") != run_key:
+        return None
+    return state

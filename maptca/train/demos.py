@@ -1,0 +1,112 @@
+"""LH_demo as training data: per-episode feature arrays, BC samples, and the policy's fixed context (plan and
+demo tokens, VA normalisation) built from them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from maptca.data.dpa import load_lerobot
+from maptca.data.features import ACTION_TASK_SPACE, OBS_ENV_STATE, OBS_STATE
+from maptca.planner.lh_demo_io import PLAN_PROGRESS, REWARD_NOW, TARGET_POSE
+from maptca.policy.action import pose_action
+from maptca.policy.features import VAFeatures, demo_tokens, pad_progress, windows
+from maptca.policy.tca import VA_STD_FLOOR
+
+
+@dataclass
+class DemoEpisode:
+    va: np.ndarray         # (T, F) VA frames
+    progress: np.ndarray   # (T, S, 3) R_LLM(o_t) per plan step
+    r_now: np.ndarray      # (T,) R_LLM(o_t)
+    action: np.ndarray     # (T, 20) the policy's actions: target poses and closures (maptca.policy.action)
+
+
+@dataclass
+class Samples:
+    """Windowed (observation, action) pairs as tensors: va (N, W, F), progress (N, S, 3), r_now (N,), action (N, A)."""
+
+    va: torch.Tensor
+    progress: torch.Tensor
+    r_now: torch.Tensor
+    action: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.action)
+
+    def take(self, idx) -> "Samples":
+        return Samples(self.va[idx], self.progress[idx], self.r_now[idx], self.action[idx])
+
+    def to(self, device) -> "Samples":
+        return Samples(*(t.to(device) for t in (self.va, self.progress, self.r_now, self.action)))
+
+
+def load_lh_demo(root: str | Path, task: str, horizon: int, step_arms: list[str], robot_state: bool = False
+                 ) -> list[DemoEpisode]:
+    """Every episode of the LH_demo dataset at `root`, featurised for the policy (VA time scale `horizon`;
+    `step_arms`: the arm of each plan step)."""
+    data = load_lerobot(root).hf_dataset.with_format("numpy")
+    ep = np.asarray(data["episode_index"]).reshape(-1)
+    state, env_state = np.stack(data[OBS_STATE]), np.stack(data[OBS_ENV_STATE])
+    progress, r_now = np.stack(data[PLAN_PROGRESS]), np.stack(data[REWARD_NOW]).reshape(-1)
+    command, target = np.stack(data[ACTION_TASK_SPACE]), np.stack(data[TARGET_POSE]).reshape(-1, 2, 7)
+    action = pose_action(target, command[:, [6, 13]])
+    va = VAFeatures(task, env_state.shape[1] // 7, horizon, robot_state)
+    out = []
+    for e in np.unique(ep):
+        rows = np.flatnonzero(ep == e)
+        prog = progress[rows].reshape(len(rows), -1, 3)
+        out.append(DemoEpisode(va=va.frames(state[rows], env_state[rows], prog, step_arms),
+                               progress=prog, r_now=r_now[rows],
+                               action=action[rows]))
+    if not out:
+        raise ValueError(f"LH_demo dataset at {root} has no episodes")
+    return out
+
+
+def to_samples(episodes: list[DemoEpisode], window: int, max_plan_steps: int) -> Samples:
+    va = np.concatenate([windows(e.va, window) for e in episodes])
+    progress = np.concatenate([pad_progress(e.progress, max_plan_steps) for e in episodes])
+    r_now = np.concatenate([e.r_now for e in episodes]).astype(np.float32)
+    action = np.concatenate([e.action for e in episodes])
+    return Samples(*(torch.from_numpy(np.ascontiguousarray(x)) for x in (va, progress, r_now, action)))
+
+
+def split_episodes(episodes: list[DemoEpisode], val_fraction: float, seed: int
+                   ) -> tuple[list[DemoEpisode], list[DemoEpisode]]:
+    """Held-out split by whole episodes (at least one each side when there are two or more)."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1); got {val_fraction}")
+    n = len(episodes)
+    n_val = 0 if n < 2 or val_fraction == 0 else min(n - 1, max(1, round(val_fraction * n)))
+    order = np.random.default_rng(seed).permutation(n)
+    val = set(order[:n_val].tolist())
+    return [e for i, e in enumerate(episodes) if i not in val], [e for i, e in enumerate(episodes) if i in val]
+
+
+@dataclass
+class PolicyContext:
+    """The fixed inputs of a TCA policy for one LH task (become module buffers)."""
+
+    va_mean: np.ndarray       # (F,)
+    va_std: np.ndarray        # (F,)
+    plan_static: np.ndarray   # (S, P)
+    demo_static: np.ndarray   # (K, D)
+    demo_reward: np.ndarray   # (K,)
+    action_mean: np.ndarray   # (A,)
+    action_std: np.ndarray    # (A,)
+
+
+def build_context(episodes: list[DemoEpisode], plan_static: np.ndarray, demo_keyframes: int) -> PolicyContext:
+    """VA and action statistics over all frames; demo tokens from the first episode (the reference demo)."""
+    frames = np.concatenate([e.va for e in episodes])
+    mean, std = frames.mean(axis=0), frames.std(axis=0)
+    ref = episodes[0]
+    va_norm = (ref.va - mean) / np.maximum(std, VA_STD_FLOOR)
+    static, reward = demo_tokens(va_norm, ref.r_now, ref.progress, demo_keyframes)
+    actions = np.concatenate([e.action for e in episodes])
+    return PolicyContext(mean.astype(np.float32), std.astype(np.float32), plan_static, static, reward,
+                         actions.mean(axis=0).astype(np.float32), actions.std(axis=0).astype(np.float32))

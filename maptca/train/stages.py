@@ -1,0 +1,156 @@
+"""The two training stages of one LH task, end to end: load LH_demo, build or load the policy, train with
+checkpoints and MLflow tracking, evaluate on a fixed seed set, write the artifacts. The Dagster assets call
+these; so can a script."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from maptca.eval.rollout import EvalResult, evaluate_policy
+from maptca.io_utils import atomic_dir
+from maptca.planner.lh_demo_io import LH_META
+from maptca.planner.schema import PlannerReply
+from maptca.policy.runtime import PolicyEnvSpec
+from maptca.tracking import Tracker
+from maptca.train.bc import BCConfig, run_key, train_bc
+from maptca.train.build import build_policy, embed_plan
+from maptca.train.checkpoint import load_policy, save_policy
+from maptca.train.dappo import DAPPOConfig, train_dappo
+from maptca.train.demos import load_lh_demo, split_episodes, to_samples
+from maptca.viz.plots import plot_curves
+
+log = logging.getLogger(__name__)
+
+POLICY_FILE, METRICS_FILE, CURVES_FILE = "policy.pt", "metrics.json", "curves.png"
+STATE_FILE, MLFLOW_RUN_FILE = "training_state.pt", "mlflow_run_id"
+
+
+@dataclass
+class TaskData:
+    """What both stages read for one partition."""
+
+    partition: str
+    task: str
+    objects: tuple[str, ...]
+    reply: PlannerReply
+    lh_demo_root: Path
+    horizon: int
+
+    @property
+    def fingerprint(self) -> str:
+        """Identity of the inputs (plan and demos) for resuming: a changed input never resumes an old state."""
+        meta = (self.lh_demo_root / LH_META).read_text()
+        return json.dumps([self.partition, self.reply.model_dump_json(), meta, self.horizon])
+
+    def env_spec(self, max_plan_steps: int) -> PolicyEnvSpec:
+        return PolicyEnvSpec(self.task, self.objects, self.reply.model_dump_json(), self.horizon, max_plan_steps)
+
+
+def demo_horizon(lh_demo_root: str | Path, factor: float) -> int:
+    """Episode horizon: `factor` times the longest LH demo."""
+    if factor < 1.0:
+        raise ValueError(f"horizon_factor must be >= 1; got {factor}")
+    demos = json.loads((Path(lh_demo_root) / LH_META).read_text())["demos"]
+    return int(math.ceil(factor * max(d["frames"] for d in demos if d["success"])))
+
+
+def eval_seeds(episodes: int, seed0: int) -> list[int]:
+    return list(range(seed0, seed0 + episodes))
+
+
+def _eval_summary(result: EvalResult) -> dict:
+    return {"episodes": result.episodes, "seeds": result.seeds, "pa_success": result.pa_success(),
+            "average_pa_success": result.average_pa_success(), "task_success": result.task_success(),
+            "mean_return": float(np.mean(result.returns)), "mean_length": float(np.mean(result.lengths))}
+
+
+def _mlflow_run_id(work: Path, key: str) -> str | None:
+    f = work / MLFLOW_RUN_FILE
+    if f.exists():
+        saved_key, _, run_id = f.read_text().partition(" ")
+        return run_id.strip() if saved_key == key else None
+    return None
+
+
+def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: float, out_dir: Path, work_dir: Path,
+                 tracker: Tracker, tags: dict[str, str], eval_episodes: int, eval_seed0: int, embedder,
+                 num_envs: int = 8, on_epoch_end=None) -> dict:
+    """BC on LH_demo: writes policy.pt, metrics.json and curves.png to `out_dir` atomically; returns the summary."""
+    episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, [s.arm for s in data.reply.steps])
+    policy = build_policy(episodes, data.reply, embed_plan(data.reply, data.objects, embedder), sizes)
+    train_eps, val_eps = split_episodes(episodes, val_fraction, config.seed)
+    S, W = policy.config.max_plan_steps, policy.config.window
+    train = to_samples(train_eps, W, S)
+    val = to_samples(val_eps, W, S) if val_eps else train.take(slice(0, 0))
+    key = run_key(config, data.fingerprint, json.dumps(policy.config.to_dict()), str(val_fraction))
+    work_dir.mkdir(parents=True, exist_ok=True)
+    params = {**asdict(config), **{f"tca.{k}": v for k, v in policy.config.to_dict().items()},
+              "val_fraction": val_fraction, "train_episodes": len(train_eps), "val_episodes": len(val_eps),
+              "train_samples": len(train), "horizon": data.horizon}
+    with tracker.run(f"bc_checkpoint/{data.partition}", tags, params, _mlflow_run_id(work_dir, key)) as run:
+        (work_dir / MLFLOW_RUN_FILE).write_text(f"{key} {run.run_id}")
+        result = train_bc(policy, train, val, config, work_dir / STATE_FILE, key, metrics=run, on_epoch_end=on_epoch_end)
+        ev = evaluate_policy(policy, data.env_spec(S), eval_seeds(eval_episodes, eval_seed0), num_envs=num_envs)
+        summary = {"method": "bc", "partition": data.partition, "final": result.final, "history": result.history,
+                   "eval": _eval_summary(ev), "horizon": data.horizon, "train_samples": len(train),
+                   "val_samples": len(val), "params": params, "mlflow_run_id": run.run_id}
+        run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success()},
+            len(result.history))
+        with atomic_dir(out_dir) as tmp:
+            save_policy(policy, tmp / POLICY_FILE, {"partition": data.partition, "task": data.task,
+                                                    "objects": list(data.objects), "horizon": data.horizon,
+                                                    "method": "bc"})
+            (tmp / METRICS_FILE).write_text(json.dumps(summary, indent=1))
+            plot_curves(result.history, "epoch", ["losses/bc_train_loss", "losses/bc_val_loss"], tmp / CURVES_FILE,
+                        f"BC on LH_demo, {data.partition}")
+        run.log_artifact(out_dir / POLICY_FILE, "checkpoint")
+        run.log_artifact(out_dir / CURVES_FILE, "plots")
+    return summary
+
+
+def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: Path, work_dir: Path,
+                    tracker: Tracker, tags: dict[str, str], eval_episodes: int, eval_seed0: int,
+                    on_iteration_end=None) -> dict:
+    """DA-PPO from the BC policy in `bc_dir`: writes policy.pt, metrics.json and curves.png to `out_dir`."""
+    policy, meta = load_policy(bc_dir / POLICY_FILE, config.device)
+    if meta.get("horizon") != data.horizon:
+        raise ValueError(f"the BC policy in {bc_dir} was trained for horizon {meta.get('horizon')}, this run uses "
+                         f"{data.horizon}: rematerialize bc_checkpoint")
+    episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, [s.arm for s in data.reply.steps])
+    S, W = policy.config.max_plan_steps, policy.config.window
+    demos = to_samples(episodes, W, S)
+    bc_bytes = (bc_dir / POLICY_FILE).read_bytes()
+    key = hashlib.sha256(json.dumps([asdict(config), data.fingerprint]).encode() + bc_bytes).hexdigest()[:16]
+    work_dir.mkdir(parents=True, exist_ok=True)
+    spec = data.env_spec(S)
+    params = {**asdict(config), "horizon": data.horizon, "demo_samples": len(demos),
+              "bc_checkpoint": str(bc_dir / POLICY_FILE)}
+    with tracker.run(f"dappo_checkpoint/{data.partition}", tags, params, _mlflow_run_id(work_dir, key)) as run:
+        (work_dir / MLFLOW_RUN_FILE).write_text(f"{key} {run.run_id}")
+        result = train_dappo(policy, spec, demos, config, work_dir / STATE_FILE, key, metrics=run,
+                             on_iteration_end=on_iteration_end)
+        ev = evaluate_policy(policy, spec, eval_seeds(eval_episodes, eval_seed0), num_envs=config.num_envs,
+                             num_workers=config.num_workers)
+        final = result.history[-1] if result.history else {}
+        summary = {"method": "dappo", "partition": data.partition, "final": final, "history": result.history,
+                   "eval": _eval_summary(ev), "horizon": data.horizon, "global_step": result.global_step,
+                   "params": params, "mlflow_run_id": run.run_id}
+        run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success()},
+            result.global_step)
+        with atomic_dir(out_dir) as tmp:
+            save_policy(policy, tmp / POLICY_FILE, {**meta, "method": "dappo"})
+            (tmp / METRICS_FILE).write_text(json.dumps(summary, indent=1))
+            plot_curves(result.history, "global_step", ["charts/episodic_return", "charts/pa_success",
+                                                         "losses/value_loss", "losses/demo_loss",
+                                                         "losses/policy_loss"], tmp / CURVES_FILE,
+                        f"DA-PPO on R_LLM, {data.partition}")
+        run.log_artifact(out_dir / POLICY_FILE, "checkpoint")
+        run.log_artifact(out_dir / CURVES_FILE, "plots")
+    return summary
