@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test bench dev clean-venv
+.PHONY: install run test bench dev mlflow-ui ui clean-venv
 
 $(STAMP): pyproject.toml requirements.txt scripts/install.sh
 	bash scripts/install.sh $(VENV)
@@ -23,6 +23,19 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.dataset_recording --quick
 
 dev: $(STAMP)
+	DAGSTER_HOME=$(CURDIR)/.dagster_home $(VENV)/bin/dagster dev -m pipelines.definitions
+
+# the MLflow UI on this project's local store (outputs/mlflow): http://127.0.0.1:5000
+mlflow-ui: $(STAMP)
+	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/outputs/mlflow/mlflow.db \
+		--default-artifact-root $(CURDIR)/outputs/mlflow/artifacts --host 127.0.0.1 --port 5000
+
+# both UIs: MLflow in the background (stopped when this target stops), Dagster in the foreground
+ui: $(STAMP)
+	@trap 'kill $$MLFLOW_PID 2>/dev/null' EXIT INT TERM; \
+	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/outputs/mlflow/mlflow.db \
+		--default-artifact-root $(CURDIR)/outputs/mlflow/artifacts --host 127.0.0.1 --port 5000 & MLFLOW_PID=$$!; \
+	echo "Dagster UI: http://127.0.0.1:3000   MLflow UI: http://127.0.0.1:5000"; \
 	DAGSTER_HOME=$(CURDIR)/.dagster_home $(VENV)/bin/dagster dev -m pipelines.definitions
 
 clean-venv:

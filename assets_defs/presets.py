@@ -28,8 +28,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "default": {"ops": {
         "pa_dataset": {"config": {"rounds": 6}},
         "lh_demo": {"config": {"demos": 16, "max_tries": 40}},
-        "bc_checkpoint": {"config": {"epochs": 30, "eval_episodes": 25}},
-        "dappo_checkpoint": {"config": {"iterations": 6, "num_envs": 8, "eval_episodes": 25}},
+        "bc_checkpoint": {"config": {"epochs": 50, "window": 8, "d_model": 128, "lh_layers": 2, "threads": 2,
+                                     "eval_episodes": 25}},
+        "dappo_checkpoint": {"config": {"iterations": 5, "num_envs": 8, "eval_episodes": 25}},
     }},
     # the paper's scale: 500 parallel envs (a GPU box: add --set dappo_checkpoint.device=cuda), 50 LH demos
     "paper": {"ops": {

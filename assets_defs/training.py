@@ -40,18 +40,19 @@ class BCCheckpointConfig(Config):
     epochs: int = Field(default=30, ge=1)
     batch_size: int = Field(default=256, ge=1)
     lr: float = Field(default=3e-4, gt=0)
-    obs_noise: float = Field(default=0.2, ge=0, description="VA input noise, in feature stds")
+    obs_noise: float = Field(default=0.3, ge=0, description="VA input noise, in feature stds")
     val_fraction: float = Field(default=0.2, ge=0, lt=1, description="held-out share of the LH demos")
     horizon_factor: float = Field(default=1.5, ge=1, description="episode horizon = this x the longest LH demo")
     window: int = Field(default=4, ge=1, description="VA frames the LH context encoder sees")
     d_model: int = Field(default=64, ge=8)
     n_heads: int = Field(default=4, ge=1)
+    lh_layers: int = Field(default=1, ge=1, description="self-attention layers of the LH context encoder")
     eval_episodes: int = Field(default=8, ge=1, description="quick evaluation episodes of the checkpoint")
     eval_seed: int = Field(default=10_000, description="first seed of the evaluation episodes")
     eval_envs: int = Field(default=8, ge=1)
     seed: int = 0
     device: str = "cpu"
-    threads: int = Field(default=2, ge=1)
+    threads: int = Field(default=1, ge=1, description="torch threads")
 
     @field_validator("device")
     @classmethod
@@ -66,16 +67,19 @@ class DAPPOCheckpointConfig(Config):
     num_envs: int = Field(default=8, ge=1, description="parallel envs (the paper: 500 on a GPU)")
     num_workers: int = Field(default=2, ge=0, description="env processes, this one included")
     rollout_steps: int = Field(default=0, ge=0, description="steps per env per iteration; 0: the episode horizon")
-    lr: float = Field(default=1e-4, gt=0)
+    lr: float = Field(default=3e-5, gt=0)
     update_epochs: int = Field(default=2, ge=1)
     minibatch_size: int = Field(default=512, ge=1)
-    demo_lambda: float = Field(default=0.5, ge=0, description="lambda of eq. (5)")
+    demo_lambda: float = Field(default=1.0, ge=0, description="lambda of eq. (5)")
     demo_decay: float = Field(default=0.9, ge=0, le=1)
     reward_scale: float = Field(default=0.1, gt=0)
+    critic_warmup: int = Field(default=1, ge=0, description="first iterations that train only the critic head")
+    target_kl: float = Field(default=0.02, ge=0, description="update epochs stop past this approximate KL (0: off)")
     eval_episodes: int = Field(default=8, ge=1)
     eval_seed: int = Field(default=10_000)
     seed: int = 0
     device: str = "cpu"
+    threads: int = Field(default=1, ge=1, description="torch threads of the update")
 
     @field_validator("device")
     @classmethod
@@ -126,7 +130,8 @@ def bc_checkpoint(context: AssetExecutionContext, config: BCCheckpointConfig, st
     data = _task_data(storage, partition, config.horizon_factor)
     bc = BCConfig(epochs=config.epochs, batch_size=config.batch_size, lr=config.lr, obs_noise=config.obs_noise,
                   seed=config.seed, device=config.device, threads=config.threads)
-    sizes = {"window": config.window, "d_model": config.d_model, "n_heads": config.n_heads}
+    sizes = {"window": config.window, "d_model": config.d_model, "n_heads": config.n_heads,
+             "lh_layers": config.lh_layers}
     out = storage.path("bc_checkpoint", partition)
     summary = run_bc_stage(data, sizes, bc, config.val_fraction, out, storage.path("work", "bc_checkpoint", partition),
                            storage.tracker(partition), _tags(context, "MAP-TCA/bc", BC_CODE_VERSION),
@@ -153,8 +158,9 @@ def dappo_checkpoint(context: AssetExecutionContext, config: DAPPOCheckpointConf
     ppo = DAPPOConfig(iterations=config.iterations, num_envs=config.num_envs, num_workers=config.num_workers,
                       rollout_steps=config.rollout_steps, lr=config.lr, update_epochs=config.update_epochs,
                       minibatch_size=config.minibatch_size, demo_lambda=config.demo_lambda,
-                      demo_decay=config.demo_decay, reward_scale=config.reward_scale, seed=config.seed,
-                      device=config.device)
+                      demo_decay=config.demo_decay, reward_scale=config.reward_scale,
+                      critic_warmup=config.critic_warmup, target_kl=config.target_kl, seed=config.seed,
+                      device=config.device, threads=config.threads)
     out = storage.path("dappo_checkpoint", partition)
     summary = run_dappo_stage(data, bc_dir, ppo, out, storage.path("work", "dappo_checkpoint", partition),
                               storage.tracker(partition), _tags(context, "MAP-TCA", DAPPO_CODE_VERSION),

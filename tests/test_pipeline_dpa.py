@@ -55,8 +55,11 @@ def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
     root = datasets / "maptca" / "dpa"
 
     first = run_main.run("smoke", ["lh1"], **kw)
-    downstream = ["lh_demo", "lh_plan", "r_llm"]
+    # the partitioned stage after the DPA: the plan, its reward, the LH demos and the policy trained on them
+    downstream = ["bc_checkpoint", "dappo_checkpoint", "lh_demo", "lh_plan", "r_llm"]
     assert first == {"lh1": ["scene", *downstream], "-": ["d_rag", "pa_dataset"]}
+    assert (out / "bc_checkpoint" / "lh1" / "policy.pt").exists()
+    assert (out / "dappo_checkpoint" / "lh1" / "policy.pt").exists()
     instance = DagsterInstance.get()
     assert _check_passed(instance)
     episodes_1, hash_1 = read_dpa_meta(root)[0]["summary"]["total_episodes"], _content_hash(root)
@@ -73,8 +76,8 @@ def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
     assert check_dpa(root, covered_pairs()) == []
     assert list((datasets / "maptca").glob(".dpa.tmp-*")), "the killed write left its temp folder (expected)"
 
-    # only the episode count changed: pa_dataset and what depends on it are recomputed, the scene is not; the
-    # killed write's temp folder is cleared
+    # only the episode count changed: pa_dataset and what depends on it (down to both policy checkpoints) are
+    # recomputed, the scene is not; the killed write's temp folder is cleared
     third = run_main.run("smoke", ["lh1"], overrides=["pa_dataset.rounds=2"], **kw)
     assert third == {"lh1": downstream, "-": ["d_rag", "pa_dataset"]}
     assert not list((datasets / "maptca").glob(".dpa.*"))

@@ -14,6 +14,7 @@ from maptca.policy.features import WindowBuffer
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.vector import VectorEnv
+from maptca.train.checkpoint import torch_threads
 
 
 @dataclass
@@ -51,12 +52,8 @@ def evaluate_policy(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int]
     policy.eval()
     device = next(policy.parameters()).device
     gen = torch.Generator().manual_seed(0)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)   # the other core steps the worker's envs
-    try:
+    with torch_threads(1):   # the other core steps the worker's envs
         return _run(policy, spec, seeds, num_envs, num_workers, deterministic, progress, device, gen)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _run(policy, spec, seeds, num_envs, num_workers, deterministic, progress, device, gen) -> EvalResult:

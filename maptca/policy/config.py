@@ -45,14 +45,14 @@ class TCAConfig:
 
     def __post_init__(self):
         positive = ("va_dim", "action_dim", "plan_token_dim", "progress_dim", "max_plan_steps", "demo_tokens",
-                    "window", "d_model", "n_heads", "ff_dim", "lh_layers")
+                    "window", "d_model", "n_heads", "ff_dim", "lh_layers", "pa_layers")
         for name in positive:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"TCAConfig.{name} must be a positive integer; got {value!r}")
-        for name in ("demo_token_dim", "pa_layers"):
+        for name in ("demo_token_dim",):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < 0:
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"TCAConfig.{name} must be a non-negative integer; got {value!r}")
         if self.d_model % self.n_heads:
             raise ValueError(f"TCAConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")

@@ -69,6 +69,13 @@ class VAFeatures:
         self.n_bodies, self.horizon = n_bodies, horizon
         self.dim = 7 * n_bodies + 1 + len(ARMS) + (88 + 2 * 9 + 2 * 3 * n_bodies if robot_state else 0)
 
+    def physical_mask(self) -> np.ndarray:
+        """(F,) 1 for measured physical features (poses, joints), 0 for the time and the phase clocks: BC's input
+        noise models sensing and tracking error, not a wrong clock."""
+        m = np.ones(self.dim, np.float32)
+        m[7 * self.n_bodies:7 * self.n_bodies + 1 + len(ARMS)] = 0.0
+        return m
+
     def frame(self, state: np.ndarray, env_state: np.ndarray, t: int, clock: np.ndarray) -> np.ndarray:
         """(F,) from state (88,) = qpos, qvel of the robot, env_state (7 n,) = body poses, step t, the phase
         clock (2,)."""

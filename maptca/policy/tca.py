@@ -84,8 +84,8 @@ class PrimitiveContextEncoder(nn.Module):
         self.demo_embed = nn.Linear(c.demo_token_dim + 1, c.d_model)
         self.register_buffer("plan_pe", sinusoidal_encoding(c.max_plan_steps, c.d_model), persistent=False)
         self.register_buffer("demo_pe", sinusoidal_encoding(c.demo_tokens, c.d_model), persistent=False)
-        self.plan_attn = _self_attention(c, max(c.pa_layers, 1))
-        self.demo_attn = _self_attention(c, max(c.pa_layers, 1))
+        self.plan_attn = _self_attention(c, c.pa_layers)
+        self.demo_attn = _self_attention(c, c.pa_layers)
         self.fuse = CrossAttentionBlock(c)
         self.norm = nn.LayerNorm(c.d_model)
 
@@ -109,8 +109,9 @@ class TCAPolicy(nn.Module):
         config: the sizes.
         va_mean, va_std: (F,) normalisation of VA frames (from the demos).
         action_mean, action_std: (A,) normalisation of actions: the Gaussian is over normalised actions z and
-            the env receives ``z * action_std + action_mean`` (`env_action`). Task-space position deltas are
-            millimetres per step while the closure spans [0, 1]; unnormalised, BC would fit the closure only.
+            the env receives ``z * action_std + action_mean`` (`env_action`). Positions vary by centimetres while
+            the closure spans [0, 1]; unnormalised, BC would fit the closure only.
+        va_noise_mask: (F,) 1 where BC's input noise applies (physical features), 0 elsewhere (time, clocks).
         plan_static: (S', P) LH_plan tokens, S' <= max_plan_steps (padded here).
         demo_static: (K, D) LH_demo keyframe tokens; demo_reward: (K,) R_LLM(s_t) at those keyframes.
     """
@@ -118,7 +119,7 @@ class TCAPolicy(nn.Module):
     def __init__(self, config: TCAConfig, va_mean: torch.Tensor | None = None, va_std: torch.Tensor | None = None,
                  plan_static: torch.Tensor | None = None, demo_static: torch.Tensor | None = None,
                  demo_reward: torch.Tensor | None = None, action_mean: torch.Tensor | None = None,
-                 action_std: torch.Tensor | None = None):
+                 action_std: torch.Tensor | None = None, va_noise_mask: torch.Tensor | None = None):
         super().__init__()
         c = self.config = config
         am = torch.zeros(c.action_dim) if action_mean is None else torch.as_tensor(action_mean).float()
@@ -131,6 +132,8 @@ class TCAPolicy(nn.Module):
         self.register_buffer("va_mean", torch.zeros(c.va_dim) if va_mean is None else torch.as_tensor(va_mean).float())
         std = torch.ones(c.va_dim) if va_std is None else torch.as_tensor(va_std).float()
         self.register_buffer("va_std", std.clamp_min(VA_STD_FLOOR))
+        mask = torch.ones(c.va_dim) if va_noise_mask is None else torch.as_tensor(va_noise_mask).float()
+        self.register_buffer("va_noise_mask", mask)   # which VA features BC's input noise perturbs
         if self.va_mean.shape != (c.va_dim,) or self.va_std.shape != (c.va_dim,):
             raise ValueError(f"va_mean and va_std must have shape ({c.va_dim},); got {tuple(self.va_mean.shape)} and "
                              f"{tuple(self.va_std.shape)}")

@@ -16,7 +16,7 @@ import torch
 from tqdm import tqdm
 
 from maptca.policy.tca import TCAPolicy
-from maptca.train.checkpoint import resume_state, rng_state, save_atomic, set_rng_state
+from maptca.train.checkpoint import resume_state, rng_state, save_atomic, set_rng_state, torch_threads
 from maptca.train.demos import Samples
 from maptca.train.losses import demo_loss
 
@@ -35,10 +35,10 @@ class BCConfig:
     lr: float = 3e-4
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
-    obs_noise: float = 0.2     # Gaussian noise on VA inputs, in units of each feature's std (robustness to drift)
+    obs_noise: float = 0.2     # Gaussian noise on physical VA inputs, in units of each feature's std (robust to drift)
     seed: int = 0
     device: str = "cpu"
-    threads: int = 2
+    threads: int = 1    # torch threads (2 is ~25% faster on an idle 2-core machine, several times slower on a busy one)
 
     def __post_init__(self):
         for name in ("epochs", "batch_size", "threads"):
@@ -96,7 +96,11 @@ def train_bc(policy: TCAPolicy, train: Samples, val: Samples, config: BCConfig, 
         metrics: called with each epoch's metrics and the epoch number.
         on_epoch_end: called after each epoch's checkpoint (tests interrupt training from it).
     """
-    torch.set_num_threads(config.threads)
+    with torch_threads(config.threads):
+        return _train_bc(policy, train, val, config, state_path, key, metrics, on_epoch_end)
+
+
+def _train_bc(policy, train, val, config, state_path, key, metrics, on_epoch_end) -> BCResult:
     device = torch.device(config.device)
     policy.to(device)
     train_d, val_d = train.to(device), val.to(device)
@@ -122,7 +126,8 @@ def train_bc(policy: TCAPolicy, train: Samples, val: Samples, config: BCConfig, 
             b = train_d.take(order[i:i + config.batch_size].to(device))
             if config.obs_noise > 0:
                 noise = torch.randn(b.va.shape, generator=gen).to(device)
-                b = Samples(b.va + config.obs_noise * policy.va_std * noise, b.progress, b.r_now, b.action)
+                scale = config.obs_noise * policy.va_std * policy.va_noise_mask
+                b = Samples(b.va + scale * noise, b.progress, b.r_now, b.action)
             loss = bc_loss(policy, b)
             opt.zero_grad(set_to_none=True)
             loss.backward()

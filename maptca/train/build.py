@@ -19,11 +19,13 @@ def embed_plan(reply: PlannerReply, objects: Sequence[str], embedder) -> np.ndar
 
 
 def build_policy(episodes: list[DemoEpisode], reply: PlannerReply, step_embeddings: np.ndarray,
-                 sizes: dict | None = None) -> TCAPolicy:
+                 sizes: dict | None = None, noise_mask: np.ndarray | None = None) -> TCAPolicy:
     """A fresh TCA policy whose context buffers come from `reply` and the first demo episode.
 
     Args:
         sizes: `TCAConfig` fields to override (window, d_model, ...); the input dims are set from the data.
+        noise_mask: (F,) the VA features BC's input noise applies to; default the episodes' own
+            (`VAFeatures.physical_mask`).
     """
     sizes = dict(sizes or {})
     plan = plan_tokens(reply, step_embeddings)
@@ -32,4 +34,4 @@ def build_policy(episodes: list[DemoEpisode], reply: PlannerReply, step_embeddin
     config = TCAConfig(va_dim=episodes[0].va.shape[1], plan_token_dim=plan_token_dim(step_embeddings.shape[1]),
                        demo_token_dim=ctx.demo_static.shape[1], **sizes)
     return TCAPolicy(config, ctx.va_mean, ctx.va_std, ctx.plan_static, ctx.demo_static, ctx.demo_reward,
-                     ctx.action_mean, ctx.action_std)
+                     ctx.action_mean, ctx.action_std, episodes[0].noise_mask if noise_mask is None else noise_mask)

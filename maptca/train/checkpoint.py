@@ -5,6 +5,7 @@ in the same folder, then a rename, so a run killed mid-write leaves the previous
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +13,20 @@ import torch
 
 from maptca.policy.config import TCAConfig
 from maptca.policy.tca import TCAPolicy
+
+
+FORMAT = "maptca.tca/2"   # /2: action normalisation and the BC noise mask are buffers
+
+
+@contextmanager
+def torch_threads(n: int):
+    """Torch's intra-op thread count set to `n` for the block, restored after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 class CheckpointError(RuntimeError):
@@ -39,7 +54,7 @@ def load_file(path: str | Path) -> dict[str, Any]:
 
 
 def policy_payload(policy: TCAPolicy, meta: dict[str, Any]) -> dict[str, Any]:
-    return {"format": "maptca.tca/1", "config": policy.config.to_dict(),
+    return {"format": FORMAT, "config": policy.config.to_dict(),
             "state_dict": {k: v.detach().cpu() for k, v in policy.state_dict().items()}, "meta": meta}
 
 
@@ -50,11 +65,16 @@ def save_policy(policy: TCAPolicy, path: str | Path, meta: dict[str, Any]) -> Pa
 def load_policy(path: str | Path, device: str = "cpu") -> tuple[TCAPolicy, dict[str, Any]]:
     """A saved policy (weights and context buffers) and its metadata."""
     payload = load_file(path)
-    if not isinstance(payload, dict) or payload.get("format") != "maptca.tca/1":
-        raise CheckpointError(f"{str(path)!r} is not a TCA policy file (format "
-                              f"{payload.get('format') if isinstance(payload, dict) else type(payload).__name__!r})")
-    policy = TCAPolicy(TCAConfig(**payload["config"]))
-    policy.load_state_dict(payload["state_dict"])
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise CheckpointError(f"{str(path)!r} is not a TCA policy file of format {FORMAT!r} (found {found!r}): "
+                              "rematerialize the checkpoint that wrote it")
+    try:
+        policy = TCAPolicy(TCAConfig(**payload["config"]))
+        policy.load_state_dict(payload["state_dict"])
+    except (TypeError, ValueError, RuntimeError, KeyError) as e:
+        raise CheckpointError(f"policy file {str(path)!r} does not match this code's TCA policy "
+                              f"({type(e).__name__}: {e})") from None
     return policy.to(device), payload["meta"]
 
 

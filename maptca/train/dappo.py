@@ -25,7 +25,7 @@ from maptca.policy.features import WindowBuffer
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.vector import VectorEnv
-from maptca.train.checkpoint import resume_state, rng_state, save_atomic, set_rng_state
+from maptca.train.checkpoint import resume_state, rng_state, save_atomic, set_rng_state, torch_threads
 from maptca.train.demos import Samples
 from maptca.train.losses import clipped_policy_loss, demo_loss, encoder_value_loss, gae
 
@@ -45,19 +45,25 @@ class DAPPOConfig:
     clip: float = 0.2
     update_epochs: int = 2
     minibatch_size: int = 512
-    lr: float = 1e-4
+    lr: float = 3e-5
     vf_coef: float = 0.5
     ent_coef: float = 0.0
     max_grad_norm: float = 0.5
-    demo_lambda: float = 0.5        # lambda of eq. (5) at the first iteration
+    target_kl: float = 0.02         # an update epoch stops early once the approximate KL passes this (0: never)
+    demo_lambda: float = 1.0        # lambda of eq. (5) at the first actor update
     demo_decay: float = 0.9         # lambda is multiplied by this after every iteration
     demo_batch: int = 128
     reward_scale: float = 0.1       # R_LLM is multiplied by this for learning (returns stay O(10))
+    critic_warmup: int = 1          # first iterations update only the critic head: BC leaves it untrained, and
+                                    # advantages (and L_E's encoder gradients) from a random critic would push
+                                    # the cloned policy anywhere
     seed: int = 0
     device: str = "cpu"
-    threads: int = 2
+    threads: int = 1                # torch threads of the update (the rollout uses 1: workers own the other cores)
 
     def __post_init__(self):
+        if self.critic_warmup < 0:
+            raise ValueError(f"DAPPOConfig.critic_warmup must be >= 0; got {self.critic_warmup!r}")
         for name in ("iterations", "num_envs", "update_epochs", "minibatch_size", "demo_batch", "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DAPPOConfig.{name} must be >= 1; got {getattr(self, name)!r}")
@@ -71,7 +77,7 @@ class DAPPOConfig:
         for name in ("clip", "lr", "max_grad_norm", "reward_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"DAPPOConfig.{name} must be > 0; got {getattr(self, name)!r}")
-        for name in ("vf_coef", "ent_coef", "demo_lambda"):
+        for name in ("vf_coef", "ent_coef", "demo_lambda", "target_kl"):
             if getattr(self, name) < 0:
                 raise ValueError(f"DAPPOConfig.{name} must be >= 0; got {getattr(self, name)!r}")
 
@@ -164,8 +170,9 @@ def collect_rollout(policy: TCAPolicy, venv: VectorEnv, seeds: list[int], steps:
 
 
 def update(policy: TCAPolicy, opt: torch.optim.Optimizer, ro: Rollout, demos: Samples, config: DAPPOConfig,
-           lam: float, generator: torch.Generator) -> dict[str, float]:
-    """One DA-PPO update on a rollout: L = L_E (eq. 4) * vf_coef + L_D (eq. 5) - ent_coef * entropy."""
+           lam: float, generator: torch.Generator, critic_only: bool = False) -> dict[str, float]:
+    """One DA-PPO update on a rollout: L = L_E (eq. 4) * vf_coef + L_D (eq. 5) - ent_coef * entropy
+    (`critic_only`: L_E alone)."""
     policy.train()
     adv, _ = gae(ro.rewards, ro.values, ro.next_values, ro.ended, config.gamma, config.gae_lambda)
     n = ro.steps
@@ -175,7 +182,10 @@ def update(policy: TCAPolicy, opt: torch.optim.Optimizer, ro: Rollout, demos: Sa
     sums = {"losses/policy_loss": 0.0, "losses/value_loss": 0.0, "losses/demo_loss": 0.0, "losses/entropy": 0.0,
             "losses/approx_kl": 0.0, "losses/clipfrac": 0.0}
     batches = 0
+    stop = False
     for _ in range(config.update_epochs):
+        if stop:
+            break
         order = torch.randperm(n, generator=generator)
         for i in range(0, n, config.minibatch_size):
             mb = order[i:i + config.minibatch_size]
@@ -189,14 +199,24 @@ def update(policy: TCAPolicy, opt: torch.optim.Optimizer, ro: Rollout, demos: Sa
             d = demos.take(torch.randint(len(demos), (config.demo_batch,), generator=generator))
             d_loss = demo_loss(policy(d.va, d.progress, d.r_now)[0], policy.normalize_action(d.action), lam)
             entropy = dist.entropy().sum(-1).mean()
-            loss = pg_loss + config.vf_coef * v_loss + d_loss - config.ent_coef * entropy
+            loss = config.vf_coef * v_loss
+            if not critic_only:
+                loss = loss + pg_loss + d_loss - config.ent_coef * entropy
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(policy.parameters(), config.max_grad_norm)
+            if critic_only:   # only the critic head learns: the shared encoder stays as BC left it
+                for name, p in policy.named_parameters():
+                    if not name.startswith("lh.critic."):
+                        p.grad = None
+            torch.nn.utils.clip_grad_norm_([p for p in policy.parameters() if p.grad is not None],
+                                           config.max_grad_norm)
             opt.step()
             for k, val in zip(sums, (pg_loss, v_loss, d_loss, entropy, kl, clipfrac)):
-                sums[k] += float(val)
+                sums[k] += float(val.detach())
             batches += 1
+            if config.target_kl and not critic_only and float(kl) > config.target_kl:
+                stop = True   # CleanRL's target_kl: this rollout has moved the policy far enough
+                break
     return {k: v / batches for k, v in sums.items()}
 
 
@@ -237,18 +257,21 @@ def train_dappo(policy: TCAPolicy, env_spec: PolicyEnvSpec, demos: Samples, conf
         for it in tqdm(range(start, config.iterations), desc="DA-PPO iterations", initial=start,
                        total=config.iterations, leave=False):
             t0 = time.perf_counter()
-            torch.set_num_threads(1)   # rollout: the other core steps the worker's envs
-            ro = collect_rollout(policy, venv, iteration_seeds(config, it), steps, gen, config.reward_scale)
-            torch.set_num_threads(config.threads)
-            lam = config.demo_lambda * config.demo_decay ** it
-            losses = update(policy, opt, ro, demos_d, config, lam, gen)
+            with torch_threads(1):   # rollout: the other core steps the worker's envs
+                ro = collect_rollout(policy, venv, iteration_seeds(config, it), steps, gen, config.reward_scale)
+            warmup = it < config.critic_warmup
+            lam = config.demo_lambda * config.demo_decay ** max(0, it - config.critic_warmup)
+            with torch_threads(config.threads):
+                losses = update(policy, opt, ro, demos_d, config, lam, gen, critic_only=warmup)
             result.global_step += ro.steps
             seconds = time.perf_counter() - t0
+            if warmup:   # only the critic learned: the actor's losses were not applied
+                losses = {k: v for k, v in losses.items() if k == "losses/value_loss"}
             row = {"iteration": it + 1, "global_step": result.global_step, **losses,
                    "charts/episodic_return": float(np.mean(ro.episode_returns)) if ro.episode_returns else 0.0,
                    "charts/episodic_length": float(np.mean(ro.episode_lengths)) if ro.episode_lengths else 0.0,
                    "charts/pa_success": float(np.mean(ro.episode_pa_success)) if ro.episode_pa_success else 0.0,
-                   "charts/demo_lambda": lam, "charts/learning_rate": config.lr,
+                   "charts/demo_lambda": 0.0 if warmup else lam, "charts/learning_rate": config.lr,
                    "charts/SPS": ro.steps / seconds, "charts/rollout_SPS": ro.steps / ro.seconds}
             result.history.append(row)
             save_atomic({"run_key": key, "iteration": it + 1, "global_step": result.global_step,

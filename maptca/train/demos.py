@@ -23,6 +23,7 @@ class DemoEpisode:
     progress: np.ndarray   # (T, S, 3) R_LLM(o_t) per plan step
     r_now: np.ndarray      # (T,) R_LLM(o_t)
     action: np.ndarray     # (T, 20) the policy's actions: target poses and closures (maptca.policy.action)
+    noise_mask: np.ndarray | None = None   # (F,) VAFeatures.physical_mask of these frames
 
 
 @dataclass
@@ -61,7 +62,7 @@ def load_lh_demo(root: str | Path, task: str, horizon: int, step_arms: list[str]
         prog = progress[rows].reshape(len(rows), -1, 3)
         out.append(DemoEpisode(va=va.frames(state[rows], env_state[rows], prog, step_arms),
                                progress=prog, r_now=r_now[rows],
-                               action=action[rows]))
+                               action=action[rows], noise_mask=va.physical_mask()))
     if not out:
         raise ValueError(f"LH_demo dataset at {root} has no episodes")
     return out

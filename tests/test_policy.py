@@ -1,0 +1,288 @@
+"""The TCA policy: shapes, the plan padding masks, config validation, the DA-PPO loss terms (eqs. 4 and 5) and
+GAE against hand-computed numbers, BC overfitting a tiny demo set, and the action conversion (target pose ->
+task-space command)."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from maptca.policy.action import ACTION_DIM, PER_ARM, command_from_action, pose_action, rot6d_to_mat
+from maptca.policy.config import TCAConfig
+from maptca.policy.features import windows
+from maptca.policy.tca import TCAPolicy
+from maptca.train.bc import LOG_STD_RANGE, BCConfig, evaluate_loss, train_bc
+from maptca.train.demos import Samples
+from maptca.train.losses import clipped_policy_loss, demo_loss, encoder_value_loss, gae
+
+# small but realistic: lh1 has 2 task bodies -> F = 7 * 2 + 1 + 2; a plan of 8 steps padded to 10
+F, P, D, S_REAL = 17, 12, 19, 8
+SIZES = dict(va_dim=F, plan_token_dim=P, demo_token_dim=D, max_plan_steps=10, demo_tokens=5, window=3,
+             d_model=16, n_heads=2, ff_dim=32)
+
+
+def _policy(seed: int = 0, **overrides) -> TCAPolicy:
+    torch.manual_seed(seed)
+    c = TCAConfig(**{**SIZES, **overrides})
+    g = torch.Generator().manual_seed(seed + 1)
+    plan = torch.randn(S_REAL, c.plan_token_dim, generator=g) if c.use_context else None
+    demo = torch.randn(c.demo_tokens, c.demo_token_dim, generator=g) if c.use_context else None
+    reward = torch.linspace(0, 5, c.demo_tokens) if c.use_context else None
+    return TCAPolicy(c, torch.randn(F, generator=g), torch.rand(F, generator=g) + 0.5, plan, demo, reward,
+                     torch.randn(ACTION_DIM, generator=g), torch.rand(ACTION_DIM, generator=g) + 0.1).eval()
+
+
+def _inputs(B: int, seed: int = 2, S: int = SIZES["max_plan_steps"]):
+    g = torch.Generator().manual_seed(seed)
+    progress = torch.rand(B, S, 3, generator=g)
+    progress[:, S_REAL:] = 0.0   # rows past the plan are zero, as pad_progress writes them
+    return torch.randn(B, SIZES["window"], F, generator=g), progress, torch.rand(B, generator=g) * 5
+
+
+# --- shapes and masks -------------------------------------------------------------------------------------------
+def test_forward_shapes_with_and_without_context():
+    pol = _policy()
+    va, progress, r_now = _inputs(4)
+    mean, value = pol(va, progress, r_now)
+    assert mean.shape == (4, ACTION_DIM) and value.shape == (4,)
+    assert torch.isfinite(mean).all() and torch.isfinite(value).all()
+    assert pol.plan_steps == S_REAL and pol.plan_pad.tolist() == [False] * S_REAL + [True] * 2
+    assert pol.env_action(mean).shape == (4, ACTION_DIM)
+    torch.testing.assert_close(pol.normalize_action(pol.env_action(mean)), mean)
+    d = pol.distribution(mean)
+    assert d.sample().shape == (4, ACTION_DIM)
+
+    bare = _policy(use_context=False, demo_token_dim=0)
+    mean, value = bare(va)
+    assert mean.shape == (4, ACTION_DIM) and value.shape == (4,)
+    assert bare.plan_steps == 0 and not hasattr(bare, "pa")
+
+    with pytest.raises(ValueError, match=r"va must have shape \(B, 3, 17\)"):
+        pol(va[:, :2], progress, r_now)
+    with pytest.raises(ValueError, match=r"progress must have shape \(4, 10, 3\)"):
+        pol(va, progress[:, :S_REAL], r_now)
+    with pytest.raises(ValueError, match=r"r_now must have shape \(4,\)"):
+        pol(va, progress, None)
+    with pytest.raises(ValueError, match=r"plan_static must have shape \(<= 10, 12\)"):
+        TCAPolicy(TCAConfig(**SIZES), plan_static=torch.zeros(11, P))
+
+
+@torch.no_grad()
+def test_padded_plan_tokens_and_progress_rows_are_masked_real_ones_are_not():
+    pol = _policy()
+    va, progress, r_now = _inputs(3)
+    mean, value = pol(va, progress, r_now)
+
+    # a padded plan token's content and the progress rows past the plan do not change the output
+    pol.plan_static[S_REAL:] = torch.randn(2, P) * 10
+    p2 = progress.clone()
+    p2[:, S_REAL:] = torch.rand(3, 2, 3) * 10
+    m2, v2 = pol(va, p2, r_now)
+    torch.testing.assert_close(m2, mean, atol=1e-6, rtol=0)
+    torch.testing.assert_close(v2, value, atol=1e-6, rtol=0)
+
+    # a real plan token does
+    pol.plan_static[S_REAL - 1] += 1.0
+    m3, v3 = pol(va, progress, r_now)
+    assert (m3 - mean).abs().max() > 1e-4
+    torch.testing.assert_close(v3, value)   # the critic sees the VA window only
+    pol.plan_static[S_REAL - 1] -= 1.0
+
+    # so does a real progress row, and R_LLM(o_t)
+    p4 = progress.clone()
+    p4[:, 0] = 1.0 - p4[:, 0]
+    assert (pol(va, p4, r_now)[0] - mean).abs().max() > 1e-4
+    assert (pol(va, progress, r_now + 1.0)[0] - mean).abs().max() > 1e-4
+
+    # the batch rows are independent (the demo branch is shared, not mixed across the batch)
+    m5, _ = pol(va[:1], progress[:1], r_now[:1])
+    torch.testing.assert_close(m5, mean[:1], atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("field, value", [
+    ("va_dim", 0), ("window", True), ("d_model", 2.5), ("action_dim", -1), ("lh_layers", 0),
+    ("pa_layers", -1), ("demo_token_dim", 0), ("dropout", 1.0), ("d_model", 17),
+])
+def test_config_validation_names_the_field(field, value):
+    with pytest.raises(ValueError, match=rf"TCAConfig\.{field}"):
+        TCAConfig(**{**SIZES, field: value})
+
+
+def test_config_without_context_needs_no_demo_tokens_and_round_trips():
+    c = TCAConfig(va_dim=5, use_context=False)
+    assert c.demo_token_dim == 0
+    assert TCAConfig(**c.to_dict()) == c
+
+
+# --- the loss terms against hand-computed numbers ---------------------------------------------------------------
+def test_encoder_value_loss_is_eq4_by_hand():
+    r = torch.tensor([[1.0, 0.0], [0.5, 2.0]])          # (T=2, N=2)
+    v = torch.tensor([[0.5, 1.0], [0.0, 1.0]], requires_grad=True)
+    nv = torch.tensor([[1.0, 0.0], [2.0, 0.0]], requires_grad=True)
+    # gamma 0.5: TD errors 1 + .5 - .5 = 1, 0 + 0 - 1 = -1, .5 + 1 - 0 = 1.5, 2 + 0 - 1 = 1
+    # sum of squares 1 + 1 + 2.25 + 1 = 5.25, over T = 2 steps: 2.625
+    loss = encoder_value_loss(r, v, nv, 0.5)
+    assert loss.item() == pytest.approx(2.625)
+    loss.backward()
+    # dL/dv = -2 td / T = -td; the bootstrapped target is fixed (semi-gradient)
+    torch.testing.assert_close(v.grad, torch.tensor([[-1.0, 1.0], [-1.5, -1.0]]))
+    assert nv.grad is None
+    # a minibatch as M rows of N = 1 is the mean over its samples: (1 + 1 + 2.25 + 1) / 4
+    flat = encoder_value_loss(r.reshape(-1, 1), v.detach().reshape(-1, 1), nv.detach().reshape(-1, 1), 0.5)
+    assert flat.item() == pytest.approx(1.3125)
+
+
+def test_demo_loss_is_eq5_demo_term_by_hand():
+    mu = torch.tensor([[1.0, 2.0], [0.0, 0.0]])
+    a_hat = torch.tensor([[0.0, 0.0], [1.0, -1.0]])
+    # per pair, summed over dims: 1 + 4 = 5 and 1 + 1 = 2; mean 3.5; lambda 0.5: 1.75
+    assert demo_loss(mu, a_hat, 0.5).item() == pytest.approx(1.75)
+    assert demo_loss(mu, a_hat, 0.0).item() == 0.0
+    assert demo_loss(a_hat, a_hat, 3.0).item() == 0.0
+
+
+def test_clipped_policy_loss_by_hand():
+    logp_new = torch.tensor([0.0, math.log(1.5), math.log(0.5)])
+    logp_old = torch.zeros(3)
+    adv = torch.tensor([1.0, 2.0, -1.0])
+    # ratios 1, 1.5, 0.5; clip 0.2: max(-A r, -A clip(r)) = max(-1, -1) = -1; max(-3, -2.4) = -2.4;
+    # max(0.5, 0.8) = 0.8; mean (-1 - 2.4 + 0.8) / 3
+    loss, kl, clipfrac = clipped_policy_loss(logp_new, logp_old, adv, 0.2)
+    assert loss.item() == pytest.approx(-2.6 / 3)
+    assert clipfrac.item() == pytest.approx(2 / 3)
+    assert kl.item() == pytest.approx(((0.5 - math.log(1.5)) + (-0.5 - math.log(0.5))) / 3)
+
+
+def test_gae_by_hand():
+    # env 0: terminates at t=1 (next value 0 there, the trace is cut), then a new episode bootstrapped from 4
+    # env 1: never ends, every next value 1
+    rewards = torch.tensor([[1.0, 0.0], [0.0, 0.0], [2.0, 0.0]])
+    values = torch.tensor([[0.5, 0.0], [1.0, 0.0], [1.0, 0.0]])
+    next_values = torch.tensor([[1.0, 1.0], [0.0, 1.0], [4.0, 1.0]])
+    ended = torch.tensor([[False, False], [True, False], [False, False]])
+    adv, ret = gae(rewards, values, next_values, ended, gamma=0.5, lam=0.5)
+    # env 0: deltas 1 + .5 - .5 = 1, 0 + 0 - 1 = -1, 2 + 2 - 1 = 3; A2 = 3, A1 = -1 (cut), A0 = 1 + .25 * -1
+    # env 1: deltas .5 each; A2 = .5, A1 = .5 + .25 * .5 = .625, A0 = .5 + .25 * .625 = .65625
+    torch.testing.assert_close(adv, torch.tensor([[0.75, 0.65625], [-1.0, 0.625], [3.0, 0.5]]))
+    torch.testing.assert_close(ret, adv + values)
+    # lambda 0 is the one-step TD error; lambda 1 with gamma 1 the Monte-Carlo return minus the value
+    adv0, _ = gae(rewards, values, next_values, ended, gamma=0.5, lam=0.0)
+    torch.testing.assert_close(adv0, rewards + 0.5 * next_values - values)
+    adv1, ret1 = gae(rewards[:2, :1], values[:2, :1], next_values[:2, :1], ended[:2, :1], gamma=1.0, lam=1.0)
+    torch.testing.assert_close(ret1, torch.tensor([[1.0], [0.0]]))   # 1 + 0 and 0 (terminated)
+
+
+# --- BC overfits a tiny demo set --------------------------------------------------------------------------------
+def _tiny_demo(T: int = 48, S: int = 10) -> Samples:
+    """One demo-shaped episode: two objects drifting toward a bowl, the time feature, phase clocks; actions are
+    target poses near the objects and closures that switch at a plan step, as in LH#1; the plan progress
+    advances step by step."""
+    t = np.linspace(0, 1, T, dtype=np.float32)
+    frames = np.zeros((T, F), np.float32)
+    for k, (x0, y0) in enumerate([(0.45, 0.2), (0.45, -0.2)]):
+        frames[:, 7 * k:7 * k + 3] = np.stack([x0 + 0.1 * t, y0 * (1 - t), 0.02 + 0.1 * np.sin(np.pi * t)], 1)
+        frames[:, 7 * k + 3] = 1.0   # identity quaternion
+    frames[:, 14] = t
+    frames[:, 15] = (np.arange(T) % 12) / 100
+    frames[:, 16] = (np.arange(T) % 16) / 100
+    progress = np.zeros((T, S, 3), np.float32)
+    active = np.minimum((t * S_REAL).astype(int), S_REAL - 1)
+    progress[np.arange(T), active, 1] = 1.0
+    for i in range(S_REAL):
+        progress[active > i, i, 0] = 1.0
+    r_now = (active + t).astype(np.float32)
+    pose = np.zeros((T, 2, 7), np.float32)
+    for k in range(2):
+        pose[:, k, :3] = frames[:, 7 * k:7 * k + 3] + [0.0, 0.0, 0.05]
+        yaw = 0.5 * t * (1 if k else -1)
+        pose[:, k, 3], pose[:, k, 6] = np.cos(yaw / 2), np.sin(yaw / 2)
+    closure = np.stack([(t > 0.3) & (t < 0.8), (t > 0.4) & (t < 0.9)], 1).astype(np.float32)
+    action = pose_action(pose, closure)
+    return Samples(*(torch.from_numpy(np.ascontiguousarray(x)) for x in
+                     (windows(frames, SIZES["window"]), progress, r_now, action)))
+
+
+def test_bc_overfits_a_tiny_demo_set(tmp_path):
+    train = _tiny_demo()
+    a = train.action
+    mean, std = train.va[:, -1].mean(0), train.va[:, -1].std(0)
+    torch.manual_seed(0)
+    c = TCAConfig(**{**SIZES, "d_model": 32, "ff_dim": 64})
+    g = torch.Generator().manual_seed(1)
+    pol = TCAPolicy(c, mean, std, torch.randn(S_REAL, P, generator=g), torch.randn(5, D, generator=g),
+                    torch.linspace(0, 8, 5), a.mean(0), a.std(0))
+    cfg = BCConfig(epochs=20, batch_size=16, lr=3e-3, weight_decay=0.0, obs_noise=0.0, seed=0, threads=1)
+    threads = torch.get_num_threads()
+    try:
+        result = train_bc(pol, train, train.take(slice(0, 0)), cfg, tmp_path / "state.pt", "tiny")
+    finally:
+        torch.set_num_threads(threads)   # train_bc sets the process-wide thread count
+    losses = [r["losses/bc_train_loss"] for r in result.history]
+    first, initial = losses[0], result.history[0]["initial_train_loss"]
+    assert len(losses) == cfg.epochs and all(r["initial_train_loss"] == initial for r in result.history)
+    assert initial > 5.0, initial      # ~ the 20 normalised action dims' variance, before training
+    assert losses[-1] <= initial / 10 and losses[-1] <= first / 10, (initial, first, losses[-1])
+    final_eval = evaluate_loss(pol, train)
+    assert final_eval <= initial / 10, (initial, final_eval)
+    assert math.isnan(result.final["losses/bc_val_loss"])   # empty validation split
+    # the exploration std comes from the residuals, clamped to the range PPO explores in
+    assert torch.all(pol.log_std >= LOG_STD_RANGE[0] - 1e-6) and torch.all(pol.log_std <= LOG_STD_RANGE[1] + 1e-6)
+    assert (tmp_path / "state.pt").exists()
+
+
+# --- the action: target poses -> task-space commands ------------------------------------------------------------
+def test_rot6d_to_mat_returns_a_rotation_matrix():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        R = rot6d_to_mat(rng.normal(size=6))
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+    # the first two columns of a rotation matrix give it back
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, q)
+    R = R.reshape(3, 3)
+    np.testing.assert_allclose(rot6d_to_mat(np.concatenate([R[:, 0], R[:, 1]]) * 3.0), R, atol=1e-12)
+
+
+def test_pose_action_then_command_reproduces_the_deltas():
+    from maptca.sim.env import BimanualEnv, EnvConfig, Randomization
+    from maptca.sim.robot import ARMS
+    from maptca.sim.task_space import CMD_PER_ARM
+
+    env = BimanualEnv(EnvConfig(task="lh1", action_mode="task", randomization=Randomization(enabled=False)))
+    env.reset(seed=0)
+    layer = env.layer
+    dpos = {"left": np.array([0.01, -0.02, 0.005]), "right": np.array([-0.004, 0.0, 0.015])}
+    drot = {"left": np.array([0.05, -0.1, 0.02]), "right": np.array([0.0, 0.03, -0.06])}
+    closure = np.array([[0.3, 0.8]])
+    target = np.zeros((1, 2, 7))
+    for k, arm in enumerate(ARMS):
+        dq, q = np.zeros(4), np.zeros(4)
+        mujoco.mju_axisAngle2Quat(dq, drot[arm] / np.linalg.norm(drot[arm]), np.linalg.norm(drot[arm]))
+        mujoco.mju_mulQuat(q, dq, layer.quat[arm])    # the rotation is in the world frame, applied on the left
+        target[0, k] = [*(layer.pos[arm] + dpos[arm]), *q]
+    action = pose_action(target, closure)
+    assert action.shape == (1, ACTION_DIM) and action.dtype == np.float32
+    np.testing.assert_allclose(action[0, [PER_ARM - 1, 2 * PER_ARM - 1]], closure[0], atol=1e-7)
+    cmd = command_from_action(action[0].astype(np.float64), layer)
+    assert cmd.shape == (2 * CMD_PER_ARM,)
+    for k, arm in enumerate(ARMS):
+        c = cmd[k * CMD_PER_ARM:(k + 1) * CMD_PER_ARM]
+        np.testing.assert_allclose(c[:3], dpos[arm], atol=1e-6)     # float32 action: ~1e-7 m at 0.5 m
+        np.testing.assert_allclose(c[3:6], drot[arm], atol=1e-5)
+        assert c[6] == pytest.approx(closure[0, k], abs=1e-7)
+    # applied, the command puts the layer's targets at the action's poses
+    layer.command(cmd)
+    for k, arm in enumerate(ARMS):
+        np.testing.assert_allclose(layer.pos[arm], target[0, k, :3], atol=1e-6)
+        assert abs(abs(float(np.dot(layer.quat[arm], target[0, k, 3:]))) - 1.0) < 1e-8
+    # the action at the layer's own pose is the zero motion command
+    here = pose_action(np.array([[[*layer.pos[a], *layer.quat[a]] for a in ARMS]]), np.zeros((1, 2)))
+    np.testing.assert_allclose(command_from_action(here[0].astype(np.float64), layer), 0.0, atol=1e-5)
+    env.close()

@@ -1,0 +1,272 @@
+"""Training the TCA policy on a real smoke LH_demo of lh1 (from the smoke DPA and a composer plan): BC and
+DA-PPO resumed after an interruption equal the uninterrupted runs, a DA-PPO iteration learns (a critic warm-up
+iteration trains the critic side only), the BC stage's MLflow run holds its metrics, tags and checkpoint and is
+continued after an interruption, and a corrupted checkpoint fails naming its file."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from maptca.train.bc import BCConfig, train_bc
+from maptca.train.build import build_policy, embed_plan
+from maptca.train.checkpoint import CheckpointError, load_file, load_policy, resume_state, save_atomic, save_policy
+from maptca.train.dappo import DAPPOConfig, train_dappo
+from maptca.train.demos import load_lh_demo, to_samples
+
+SIZES = {"window": 2, "d_model": 32, "n_heads": 4}   # the smoke preset's
+
+
+class Interrupt(Exception):
+    """Raised from a training callback: the process died after that epoch's (iteration's) checkpoint."""
+
+
+def _interrupt_after(n: int):
+    def callback(i: int) -> None:
+        if i == n:
+            raise Interrupt(i)
+    return callback
+
+
+@pytest.fixture(autouse=True)
+def _keep_torch_threads():
+    """The trainers set the process-wide torch thread count; put it back for the other tests."""
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def lh1(smoke_dpa, rag, tmp_path_factory):
+    """A real smoke LH_demo dataset of lh1 (two successful synthesized demos of a composer plan), its plan,
+    and a freshly built policy."""
+    from maptca.planner.backends import BackendConfig
+    from maptca.planner.demo import DPASource, synthesize
+    from maptca.planner.lh_demo_io import write_lh_demos
+    from maptca.planner.planner import plan_request, planning_scene
+    from maptca.sim.tasks import TASKS, variant
+    from maptca.train.stages import TaskData, demo_horizon
+
+    embedder, index = rag
+    task, objects = variant("lh1")
+    reply = plan_request(TASKS[task].request, task, objects, index, embedder, BackendConfig()).reply
+    source = DPASource.load(smoke_dpa[0])
+    demos = []
+    for seed in range(11, 21):
+        demos.append(synthesize(task, objects, reply, source, seed=seed))
+        if sum(d.success for d in demos) == 2:
+            break
+    assert sum(d.success for d in demos) == 2, [d.pa_results for d in demos]
+    env = planning_scene(task, objects)
+    bodies = list(env.h.task_bodies)
+    env.close()
+    root = write_lh_demos(demos, tmp_path_factory.mktemp("lh_demo") / "maptca" / "lh_demo_lh1", "maptca/lh_demo_lh1",
+                          fps=25, request=TASKS[task].request, bodies=bodies,
+                          meta={"task": task, "objects": list(objects), "success_rate": 2 / len(demos),
+                                "tries": len(demos)})
+    data = TaskData("lh1", task, tuple(objects), reply, root, demo_horizon(root, 1.0))
+    episodes = load_lh_demo(root, task, data.horizon, [s.arm for s in reply.steps])
+    embeddings = embed_plan(reply, objects, embedder)
+    torch.manual_seed(0)
+    policy = build_policy(episodes, reply, embeddings, SIZES)
+    S, W = policy.config.max_plan_steps, policy.config.window
+    return SimpleNamespace(data=data, episodes=episodes, policy=policy, samples=to_samples(episodes, W, S),
+                           spec=data.env_spec(S), embedder=embedder)
+
+
+def _assert_same_state(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.allclose(a[k].float(), b[k].float(), atol=1e-6, rtol=0), k
+
+
+# --- BC ---------------------------------------------------------------------------------------------------------
+def test_bc_resumed_after_an_interruption_equals_the_uninterrupted_run(lh1, tmp_path):
+    assert len(lh1.episodes) == 2 and lh1.policy.plan_steps == len(lh1.data.reply.steps)
+    # BC's input noise perturbs the measured poses, not the time and the phase clocks (the last 3 of lh1's 17)
+    assert lh1.policy.va_noise_mask.tolist() == [1.0] * 14 + [0.0] * 3
+    W, S = lh1.policy.config.window, lh1.policy.config.max_plan_steps
+    train, val = to_samples(lh1.episodes[:1], W, S), to_samples(lh1.episodes[1:], W, S)
+    # obs noise on: the resumed run must also continue the random generator
+    cfg = BCConfig(epochs=3, batch_size=64, obs_noise=0.2, threads=1)
+
+    full = copy.deepcopy(lh1.policy)
+    ref = train_bc(full, train, val, cfg, tmp_path / "full.pt", "run-a")
+
+    part = copy.deepcopy(lh1.policy)
+    with pytest.raises(Interrupt):
+        train_bc(part, train, val, cfg, tmp_path / "part.pt", "run-a", on_epoch_end=_interrupt_after(1))
+    assert resume_state(tmp_path / "part.pt", "run-a")["epoch"] == 1
+    assert resume_state(tmp_path / "part.pt", "another-run") is None   # another run's key never resumes it
+    resumed = copy.deepcopy(lh1.policy)   # as a restarted process would: fresh weights, the state from the file
+    seen = []
+    res = train_bc(resumed, train, val, cfg, tmp_path / "part.pt", "run-a", on_epoch_end=seen.append)
+
+    assert res.resumed_from_epoch == 1 and seen == [2, 3]
+    assert res.history == ref.history and len(res.history) == 3
+    assert ref.final["losses/bc_train_loss"] < ref.history[0]["initial_train_loss"]
+    assert np.isfinite(ref.final["losses/bc_val_loss"])
+    _assert_same_state(resumed.state_dict(), full.state_dict())
+    # and the weights did move
+    assert any(not torch.equal(v, lh1.policy.state_dict()[k]) for k, v in full.state_dict().items())
+
+
+# --- DA-PPO -----------------------------------------------------------------------------------------------------
+# the first of the two iterations updates the critic only (BC leaves it untrained), the second everything
+PPO = DAPPOConfig(iterations=2, num_envs=2, num_workers=2, rollout_steps=24, minibatch_size=24, update_epochs=2,
+                  demo_batch=64, critic_warmup=1, threads=1)
+FIXED_BUFFERS = ("va_mean", "va_std", "va_noise_mask", "action_mean", "action_std", "plan_static", "plan_pad",
+                 "demo_static", "demo_reward")
+ACTOR = ("head.", "decoder.", "pa.", "log_std")   # what only the policy's losses (clip, demo) train
+CRITIC = ("lh.critic.", "lh.embed.", "lh.attn.", "lh.norm.")   # the value head and the LH encoder it reads
+
+
+def _changed(before: dict, after: dict) -> list[str]:
+    return [k for k in before if not torch.equal(before[k], after[k])]
+
+
+@pytest.fixture(scope="module")
+def dappo_runs(lh1, tmp_path_factory):
+    """Two DA-PPO iterations uninterrupted (with the weights after the first kept), and the same run
+    interrupted after its first iteration and resumed."""
+    tmp = tmp_path_factory.mktemp("dappo")
+    threads = torch.get_num_threads()
+    try:
+        full = copy.deepcopy(lh1.policy)
+        after_first = {}
+
+        def keep(i):
+            if i == 1:
+                after_first.update({k: v.clone() for k, v in full.state_dict().items()})
+
+        ref = train_dappo(full, lh1.spec, lh1.samples, PPO, tmp / "full.pt", "ppo-a", on_iteration_end=keep)
+        part = copy.deepcopy(lh1.policy)
+        with pytest.raises(Interrupt):
+            train_dappo(part, lh1.spec, lh1.samples, PPO, tmp / "part.pt", "ppo-a",
+                        on_iteration_end=_interrupt_after(1))
+        resumed = copy.deepcopy(lh1.policy)
+        res = train_dappo(resumed, lh1.spec, lh1.samples, PPO, tmp / "part.pt", "ppo-a")
+    finally:
+        torch.set_num_threads(threads)
+    return SimpleNamespace(full=full, ref=ref, after_first=after_first, resumed=resumed, res=res)
+
+
+def test_one_dappo_iteration_changes_the_weights(lh1, tmp_path):
+    cfg = dataclasses.replace(PPO, iterations=1, critic_warmup=0, num_workers=1)
+    policy = copy.deepcopy(lh1.policy)
+    result = train_dappo(policy, lh1.spec, lh1.samples, cfg, tmp_path / "state.pt", "one")
+    changed = _changed(lh1.policy.state_dict(), policy.state_dict())
+    for group in ACTOR + CRITIC:
+        assert any(k.startswith(group) for k in changed), (group, changed)
+    assert not set(FIXED_BUFFERS) & set(changed), changed   # the task's context is fixed
+    (row,) = result.history
+    assert row["iteration"] == 1 and row["global_step"] == result.global_step == cfg.num_envs * cfg.rollout_steps
+    for k in ("losses/policy_loss", "losses/value_loss", "losses/demo_loss", "losses/approx_kl", "charts/SPS"):
+        assert np.isfinite(row[k]), (k, row[k])
+    assert row["losses/demo_loss"] > 0 and row["charts/demo_lambda"] == cfg.demo_lambda
+    assert resume_state(tmp_path / "state.pt", "one")["iteration"] == 1
+
+
+def test_critic_warmup_iteration_trains_the_critic_only(lh1, dappo_runs):
+    before, first, last = lh1.policy.state_dict(), dappo_runs.after_first, dappo_runs.full.state_dict()
+    warm = _changed(before, first)
+    assert all(k.startswith(CRITIC) for k in warm) and any(k.startswith("lh.critic.") for k in warm), \
+        [k for k in warm if not k.startswith(CRITIC)]
+    full = _changed(first, last)
+    for group in ACTOR + CRITIC:
+        assert any(k.startswith(group) for k in full), (group, full)
+    assert not set(FIXED_BUFFERS) & set(full), full
+    h = dappo_runs.ref.history
+    assert [r["global_step"] for r in h] == [48, 96]
+    # lambda is 0 while only the critic learns, then starts its decay at the first actor update
+    assert h[0]["charts/demo_lambda"] == 0.0 and "losses/demo_loss" not in h[0]
+    assert h[1]["charts/demo_lambda"] == pytest.approx(PPO.demo_lambda)
+
+
+def test_dappo_resumed_after_an_interruption_equals_the_uninterrupted_run(dappo_runs):
+    ref, res = dappo_runs.ref, dappo_runs.res
+    assert res.resumed_from_iteration == 1
+    assert res.global_step == ref.global_step == PPO.iterations * PPO.num_envs * PPO.rollout_steps
+    timing = ("charts/SPS", "charts/rollout_SPS")   # wall-clock rates: the only fields that may differ
+    strip = lambda h: [{k: v for k, v in r.items() if k not in timing} for r in h]  # noqa: E731
+    assert strip(res.history) == strip(ref.history) and len(res.history) == 2
+    _assert_same_state(dappo_runs.resumed.state_dict(), dappo_runs.full.state_dict())
+
+
+# --- the BC stage's MLflow run ----------------------------------------------------------------------------------
+def test_bc_stage_mlflow_run_has_metrics_tags_and_checkpoint(lh1, tmp_path):
+    from dagster import AssetKey
+    from mlflow.tracking import MlflowClient
+
+    from assets_defs.training import BC_CODE_VERSION, _tags
+    from maptca.tracking import Tracker
+    from maptca.train.stages import METRICS_FILE, POLICY_FILE, run_bc_stage
+
+    context = SimpleNamespace(run=SimpleNamespace(run_id="dagster-run-1"), asset_key=AssetKey("bc_checkpoint"),
+                              partition_key="lh1")
+    tags = _tags(context, "MAP-TCA/bc", BC_CODE_VERSION)
+    tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
+    cfg = BCConfig(epochs=3, batch_size=128, threads=1)
+    out, work = tmp_path / "bc_checkpoint" / "lh1", tmp_path / "work"
+    args = (lh1.data, SIZES, cfg, 0.5, out, work, tracker, tags, 1, 10_000, lh1.embedder)
+
+    # interrupted after epoch 2, then run again: one MLflow run, continued, with no gaps or duplicate steps
+    with pytest.raises(Interrupt):
+        run_bc_stage(*args, num_envs=1, on_epoch_end=_interrupt_after(2))
+    summary = run_bc_stage(*args, num_envs=1)
+
+    client = MlflowClient(tracking_uri=tracker.uri)
+    run = client.get_run(summary["mlflow_run_id"])
+    assert run.info.status == "FINISHED"
+    exp = client.get_experiment_by_name("maptca/lh1")
+    assert [r.info.run_id for r in client.search_runs([exp.experiment_id])] == [run.info.run_id]
+    history = client.get_metric_history(run.info.run_id, "losses/bc_train_loss")
+    assert sorted(m.step for m in history) == [1, 2, 3]
+    assert [m.value for m in sorted(history, key=lambda m: m.step)] == pytest.approx(
+        [r["losses/bc_train_loss"] for r in summary["history"]])
+    assert len(client.get_metric_history(run.info.run_id, "losses/bc_val_loss")) == cfg.epochs
+    assert "eval/average_pa_success" in run.data.metrics
+    for k in ("dagster_run_id", "asset", "partition", "method", "code_version"):
+        assert k in run.data.tags, k
+    assert run.data.tags["dagster_run_id"] == "dagster-run-1" and run.data.tags["asset"] == "bc_checkpoint"
+    assert run.data.tags["partition"] == "lh1" and run.data.tags["code_version"] == BC_CODE_VERSION
+    assert run.data.params["epochs"] == "3" and run.data.params["tca.window"] == "2"
+    assert [a.path for a in client.list_artifacts(run.info.run_id, "checkpoint")] == ["checkpoint/policy.pt"]
+    assert "plots/curves.png" in [a.path for a in client.list_artifacts(run.info.run_id, "plots")]
+    # the artifacts live under the tracker's root, not in ./mlruns
+    assert list((tmp_path / "mlflow" / "artifacts").rglob("policy.pt"))
+
+    policy, meta = load_policy(out / POLICY_FILE)
+    assert meta["horizon"] == lh1.data.horizon and meta["method"] == "bc"
+    assert (out / METRICS_FILE).exists() and summary["final"]["epoch"] == 3
+    va, prog, r_now = lh1.samples.va[:4], lh1.samples.progress[:4], lh1.samples.r_now[:4]
+    assert policy(va, prog, r_now)[0].shape == (4, 20)
+
+
+# --- checkpoint files -------------------------------------------------------------------------------------------
+def test_corrupted_checkpoint_raises_checkpoint_error_naming_the_file(lh1, tmp_path):
+    bad = tmp_path / "training_state.pt"
+    bad.write_bytes(b"\x00not a torch file at all")
+    with pytest.raises(CheckpointError, match="training_state.pt"):
+        load_file(bad)
+    # a truncated (half-written) file likewise, and the trainer reports it rather than silently starting over
+    good = save_policy(lh1.policy, tmp_path / "policy.pt", {"horizon": 1})
+    data = good.read_bytes()
+    (tmp_path / "half.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match=r"half\.pt.*corrupted or truncated"):
+        load_policy(tmp_path / "half.pt")
+    with pytest.raises(CheckpointError, match="training_state.pt"):
+        train_bc(copy.deepcopy(lh1.policy), lh1.samples, lh1.samples.take(slice(0, 0)), BCConfig(epochs=1), bad, "k")
+    # a readable file that is not a policy
+    save_atomic({"run_key": "x"}, tmp_path / "state.pt")
+    with pytest.raises(CheckpointError, match=r"state\.pt.*not a TCA policy file"):
+        load_policy(tmp_path / "state.pt")
+    assert not list(tmp_path.glob(".*.tmp-*"))   # atomic writes leave no temp files
+    policy, meta = load_policy(good)
+    _assert_same_state(policy.state_dict(), lh1.policy.state_dict())
+    assert meta == {"horizon": 1}
