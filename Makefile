@@ -21,6 +21,8 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.sim_throughput --quick
 	$(PY) -m benchmarks.operator_success --quick
 	$(PY) -m benchmarks.dataset_recording --quick
+	$(PY) -m benchmarks.planner --quick
+	$(PY) -m benchmarks.training --quick
 
 dev: $(STAMP)
 	DAGSTER_HOME=$(CURDIR)/.dagster_home $(VENV)/bin/dagster dev -m pipelines.definitions

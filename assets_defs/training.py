@@ -34,7 +34,22 @@ def _device(v: str) -> str:
     return v
 
 
-class BCCheckpointConfig(Config):
+class _TrainingConfig(Config):
+    """What both training assets share: the evaluation of the checkpoint, the seed and where torch runs."""
+
+    eval_episodes: int = Field(default=8, ge=1, description="evaluation episodes of the checkpoint")
+    eval_seed: int = Field(default=10_000, description="first seed of the evaluation episodes")
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = Field(default=1, ge=1, description="torch threads of the learning steps")
+
+    @field_validator("device")
+    @classmethod
+    def _check_device(cls, v: str) -> str:
+        return _device(v)
+
+
+class BCCheckpointConfig(_TrainingConfig):
     """Behavior cloning on LH_demo, the TCA sizes, and the quick evaluation of the checkpoint."""
 
     epochs: int = Field(default=30, ge=1)
@@ -47,23 +62,13 @@ class BCCheckpointConfig(Config):
     d_model: int = Field(default=64, ge=8)
     n_heads: int = Field(default=4, ge=1)
     lh_layers: int = Field(default=1, ge=1, description="self-attention layers of the LH context encoder")
-    eval_episodes: int = Field(default=8, ge=1, description="quick evaluation episodes of the checkpoint")
-    eval_seed: int = Field(default=10_000, description="first seed of the evaluation episodes")
     eval_envs: int = Field(default=8, ge=1)
-    seed: int = 0
-    device: str = "cpu"
-    threads: int = Field(default=1, ge=1, description="torch threads")
-
-    @field_validator("device")
-    @classmethod
-    def _check_device(cls, v: str) -> str:
-        return _device(v)
 
 
-class DAPPOCheckpointConfig(Config):
+class DAPPOCheckpointConfig(_TrainingConfig):
     """DA-PPO fine-tuning from the BC weights, and the quick evaluation of the checkpoint."""
 
-    iterations: int = Field(default=6, ge=1)
+    iterations: int = Field(default=5, ge=1)
     num_envs: int = Field(default=8, ge=1, description="parallel envs (the paper: 500 on a GPU)")
     num_workers: int = Field(default=2, ge=0, description="env processes, this one included")
     rollout_steps: int = Field(default=0, ge=0, description="steps per env per iteration; 0: the episode horizon")
@@ -75,16 +80,6 @@ class DAPPOCheckpointConfig(Config):
     reward_scale: float = Field(default=0.1, gt=0)
     critic_warmup: int = Field(default=1, ge=0, description="first iterations that train only the critic head")
     target_kl: float = Field(default=0.02, ge=0, description="update epochs stop past this approximate KL (0: off)")
-    eval_episodes: int = Field(default=8, ge=1)
-    eval_seed: int = Field(default=10_000)
-    seed: int = 0
-    device: str = "cpu"
-    threads: int = Field(default=1, ge=1, description="torch threads of the update")
-
-    @field_validator("device")
-    @classmethod
-    def _check_device(cls, v: str) -> str:
-        return _device(v)
 
 
 def _task_data(storage: Storage, partition: str, horizon_factor: float = 1.0, horizon: int | None = None):

@@ -1,7 +1,7 @@
 """Training throughput of the TCA policy on one LH task: behavior cloning and DA-PPO, and what learning costs
 DA-PPO on top of collecting its experience.
 
-Measures, on lh1 with the asset's default policy sizes (window 4, d_model 64) and the trainers' default configs:
+Measures, on lh1 with the `default` preset's policy sizes and the trainers' default configs:
   (a) BC: `train_bc` on the LH demos' windowed samples (batch 256, obs noise on, a checkpoint per epoch), in
       training samples per second (per epoch: samples / epoch wall time, median over the epochs after the first);
   (b) rollout: `collect_rollout` alone (seeded reset of every env, then the policy's sampling inference and
@@ -12,7 +12,7 @@ Measures, on lh1 with the asset's default policy sizes (window 4, d_model 64) an
 (b) and (c) share one `VectorEnv` (`--envs` envs on `--workers` processes, the DA-PPO defaults) and the same
 policy, interleaved in rounds and summarised by medians, because these machines are shared and noisy: compare
 ``ppo_vs_rollout`` = (c) / (b), not the absolute rates. BC and the update run on the configs' torch threads
-(2) unless ``--threads`` says otherwise; on a shared machine two OpenMP threads can be many times slower than
+(1) unless ``--threads`` says otherwise; on a shared machine two OpenMP threads can be many times slower than
 one (``other_load_cores_*`` says how busy the rest of the machine was). The last line is one JSON object.
 
 Data: the plan at ``<output-root>/planner/lh1/plan.json`` and the LH_demo dataset at
@@ -41,7 +41,16 @@ from benchmarks.sim_throughput import _busy_cpu_seconds, _cpu_seconds
 
 TARGETS = {"ppo_vs_rollout": 0.5}
 PARTITION = "lh1"
-SIZES = {"window": 4, "d_model": 64, "n_heads": 4}   # BCCheckpointConfig's defaults
+def _default_sizes() -> dict:
+    """The TCA sizes of the `default` preset (what `make run` trains)."""
+    from assets_defs.presets import run_config
+    from assets_defs.training import BCCheckpointConfig
+
+    bc = BCCheckpointConfig(**run_config("default")["ops"]["bc_checkpoint"]["config"])
+    return {"window": bc.window, "d_model": bc.d_model, "n_heads": bc.n_heads, "lh_layers": bc.lh_layers}
+
+
+SIZES = _default_sizes()
 HORIZON_FACTOR = 1.5                                # likewise
 
 
@@ -123,7 +132,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--bc-epochs", type=int, default=None)
     ap.add_argument("--bc-samples", type=int, default=None, help="BC on the first N samples (--quick: 1024)")
     ap.add_argument("--threads", type=int, default=None,
-                    help="torch threads of BC and of the DA-PPO update (default: the configs', 2)")
+                    help="torch threads of BC and of the DA-PPO update (default: the configs', 1)")
     ap.add_argument("--datasets-root", default="datasets")
     ap.add_argument("--output-root", default="outputs")
     ap.add_argument("--build", action="store_true", help="build the data even when it is on disk")

@@ -16,7 +16,7 @@ import torch
 from tqdm import tqdm
 
 from maptca.policy.tca import TCAPolicy
-from maptca.train.checkpoint import resume_state, rng_state, save_atomic, set_rng_state, torch_threads
+from maptca.train.checkpoint import restore_training, resume_state, rng_state, save_atomic, torch_threads
 from maptca.train.demos import Samples
 from maptca.train.losses import demo_loss
 
@@ -110,9 +110,7 @@ def _train_bc(policy, train, val, config, state_path, key, metrics, on_epoch_end
     start = 0
     state = resume_state(state_path, key)
     if state is not None:
-        policy.load_state_dict(state["policy"])
-        opt.load_state_dict(state["optimizer"])
-        set_rng_state(gen, state["rng"])
+        restore_training(state, policy, opt, gen)
         result.history = state["history"]
         start = result.resumed_from_epoch = state["epoch"]
         log.info("BC resumes after epoch %d from %s", start, state_path)

@@ -87,6 +87,14 @@ def set_rng_state(generator: torch.Generator, state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
 
 
+def restore_training(state: dict[str, Any], policy: TCAPolicy, optimizer: torch.optim.Optimizer,
+                     generator: torch.Generator) -> None:
+    """Loads a training state's weights, optimizer and random generators into the live objects."""
+    policy.load_state_dict(state["policy"])
+    optimizer.load_state_dict(state["optimizer"])
+    set_rng_state(generator, state["rng"])
+
+
 def resume_state(path: str | Path, run_key: str) -> dict[str, Any] | None:
     """The training state at `path` if it belongs to the run `run_key` (same inputs and config), else None."""
     path = Path(path)

@@ -25,7 +25,7 @@ from maptca.policy.features import WindowBuffer
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.vector import VectorEnv
-from maptca.train.checkpoint import resume_state, rng_state, save_atomic, set_rng_state, torch_threads
+from maptca.train.checkpoint import restore_training, resume_state, rng_state, save_atomic, torch_threads
 from maptca.train.demos import Samples
 from maptca.train.losses import clipped_policy_loss, demo_loss, encoder_value_loss, gae
 
@@ -244,9 +244,7 @@ def train_dappo(policy: TCAPolicy, env_spec: PolicyEnvSpec, demos: Samples, conf
     start = 0
     state = resume_state(state_path, key)
     if state is not None:
-        policy.load_state_dict(state["policy"])
-        opt.load_state_dict(state["optimizer"])
-        set_rng_state(gen, state["rng"])
+        restore_training(state, policy, opt, gen)
         result.history, result.global_step = state["history"], state["global_step"]
         start = result.resumed_from_iteration = state["iteration"]
         log.info("DA-PPO resumes after iteration %d from %s", start, state_path)
