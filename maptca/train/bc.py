@@ -35,7 +35,7 @@ class BCConfig:
     lr: float = 3e-4
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
-    obs_noise: float = 0.2     # Gaussian noise on physical VA inputs, in units of each feature's std (robust to drift)
+    obs_noise: float = 0.3     # Gaussian noise on physical VA inputs, in units of each feature's std (robust to drift)
     seed: int = 0
     device: str = "cpu"
     threads: int = 1    # torch threads (2 is ~25% faster on an idle 2-core machine, several times slower on a busy one)
