@@ -3,6 +3,7 @@ R_LLM from the BC weights), one per scene variant, each one MLflow run."""
 
 # No `from __future__ import annotations` here: Dagster checks the `context` annotation at definition time.
 import base64
+import json
 from pathlib import Path
 
 from dagster import AssetExecutionContext, Config, MaterializeResult, MetadataValue, asset
@@ -142,14 +143,14 @@ def bc_checkpoint(context: AssetExecutionContext, config: BCCheckpointConfig, st
 def dappo_checkpoint(context: AssetExecutionContext, config: DAPPOCheckpointConfig,
                      storage: Storage) -> MaterializeResult:
     """The TCA policy fine-tuned online with DA-PPO on R_LLM in parallel envs, from the BC weights."""
-    from maptca.train.checkpoint import load_policy
     from maptca.train.dappo import DAPPOConfig
-    from maptca.train.stages import POLICY_FILE, run_dappo_stage
+    from maptca.train.stages import METRICS_FILE, run_dappo_stage
 
     partition = context.partition_key
     bc_dir = storage.path("bc_checkpoint", partition)
-    _, meta = load_policy(bc_dir / POLICY_FILE)
-    data = _task_data(storage, partition, horizon=int(meta["horizon"]))   # the time scale the policy learned
+    # the time scale the BC policy learned (run_dappo_stage checks it against the policy file)
+    horizon = int(json.loads((bc_dir / METRICS_FILE).read_text())["horizon"])
+    data = _task_data(storage, partition, horizon=horizon)
     ppo = DAPPOConfig(iterations=config.iterations, num_envs=config.num_envs, num_workers=config.num_workers,
                       rollout_steps=config.rollout_steps, lr=config.lr, update_epochs=config.update_epochs,
                       minibatch_size=config.minibatch_size, demo_lambda=config.demo_lambda,

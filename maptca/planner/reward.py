@@ -98,13 +98,10 @@ class RewardLLM:
                 continue
             if not all(done.get(w, False) for w in t.waits):
                 continue
-            d = float(np.linalg.norm(data.site_xpos[self.site[t.arm]] - self.goal(t, data)))
-            rd = t.spec.w_dist * (1.0 - np.tanh(d / t.spec.dist_scale))
+            rd, ra = self._shaped(t, data)
             terms[f"dist/{t.key}"] = rd
             r_dist += rd
-            if t.spec.goal_tilt_deg is not None and t.spec.w_align > 0:
-                err = abs(tilt_of(data.xquat[t.obj_id]) - np.deg2rad(t.spec.goal_tilt_deg))
-                ra = t.spec.w_align * (1.0 - err / np.pi)
+            if ra is not None:
                 terms[f"align/{t.key}"] = ra
                 r_align += ra
         collisions = self._collisions(data)
@@ -124,13 +121,18 @@ class RewardLLM:
                 continue
             if not all(done.get(w, False) for w in t.waits):
                 continue
-            d = float(np.linalg.norm(data.site_xpos[self.site[t.arm]] - self.goal(t, data)))
-            shaped = t.spec.w_dist * (1.0 - np.tanh(d / t.spec.dist_scale))
-            if t.spec.goal_tilt_deg is not None and t.spec.w_align > 0:
-                err = abs(tilt_of(data.xquat[t.obj_id]) - np.deg2rad(t.spec.goal_tilt_deg))
-                shaped += t.spec.w_align * (1.0 - err / np.pi)
-            out[i, 1:] = 1.0, shaped
+            rd, ra = self._shaped(t, data)
+            out[i, 1:] = 1.0, rd + (ra or 0.0)
         return out
+
+    def _shaped(self, t: _Term, data: mujoco.MjData) -> tuple[float, float | None]:
+        """An active step's R_dist and its R_align (None when the step has no tilt goal)."""
+        d = float(np.linalg.norm(data.site_xpos[self.site[t.arm]] - self.goal(t, data)))
+        rd = t.spec.w_dist * (1.0 - np.tanh(d / t.spec.dist_scale))
+        if t.spec.goal_tilt_deg is None or t.spec.w_align <= 0:
+            return rd, None
+        err = abs(tilt_of(data.xquat[t.obj_id]) - np.deg2rad(t.spec.goal_tilt_deg))
+        return rd, t.spec.w_align * (1.0 - err / np.pi)
 
     def _collisions(self, data: mujoco.MjData) -> int:
         n = 0

@@ -62,7 +62,6 @@ class PolicyEnv(gym.Env):
         self.env = BimanualEnv(EnvConfig(task=spec.task, objects=spec.objects, action_mode="task",
                                          max_steps=spec.horizon), plan=to_pa_steps(reply))
         self.reward = self.env.reward_fn = RewardLLM(reply, self.env.model)
-        self.plan_keys = [s.key for s in self.env.plan]
         self.device = ScriptedOperator(self.env)   # only its per-PA hand presets are used
         self._active: dict[str, str | None] = {}
         self.va = VAFeatures(spec.task, len(self.env.h.task_bodies), spec.horizon, spec.robot_state)
