@@ -83,6 +83,28 @@ class DAPPOCheckpointConfig(_TrainingConfig):
     target_kl: float = Field(default=0.02, ge=0, description="update epochs stop past this approximate KL (0: off)")
 
 
+def bc_settings(config: BCCheckpointConfig, **sizes):
+    """The library's BCConfig and the TCA sizes (plus `sizes`, e.g. use_context=False) of a BC config section."""
+    from maptca.train.bc import BCConfig
+
+    bc = BCConfig(epochs=config.epochs, batch_size=config.batch_size, lr=config.lr, obs_noise=config.obs_noise,
+                  seed=config.seed, device=config.device, threads=config.threads)
+    return bc, {"window": config.window, "d_model": config.d_model, "n_heads": config.n_heads,
+                "lh_layers": config.lh_layers, **sizes}
+
+
+def ppo_settings(config: DAPPOCheckpointConfig):
+    """The library's DAPPOConfig of a DA-PPO config section."""
+    from maptca.train.dappo import DAPPOConfig
+
+    return DAPPOConfig(iterations=config.iterations, num_envs=config.num_envs, num_workers=config.num_workers,
+                       rollout_steps=config.rollout_steps, lr=config.lr, update_epochs=config.update_epochs,
+                       minibatch_size=config.minibatch_size, demo_lambda=config.demo_lambda,
+                       demo_decay=config.demo_decay, reward_scale=config.reward_scale,
+                       critic_warmup=config.critic_warmup, target_kl=config.target_kl, seed=config.seed,
+                       device=config.device, threads=config.threads)
+
+
 def _task_data(storage: Storage, partition: str, horizon_factor: float = 1.0, horizon: int | None = None):
     """The partition's plan and LH_demo; the horizon given, or `horizon_factor` x the longest demo."""
     from maptca.train.stages import TaskData, demo_horizon
@@ -93,12 +115,12 @@ def _task_data(storage: Storage, partition: str, horizon_factor: float = 1.0, ho
                     horizon or demo_horizon(root, horizon_factor))
 
 
-def _tags(context: AssetExecutionContext, method: str, code_version: str) -> dict[str, str]:
+def training_tags(context: AssetExecutionContext, method: str, code_version: str) -> dict[str, str]:
     return {"dagster_run_id": context.run.run_id, "asset": context.asset_key.to_user_string(),
             "partition": context.partition_key, "method": method, "code_version": code_version}
 
 
-def _metadata(summary: dict, out: Path) -> dict:
+def training_metadata(summary: dict, out: Path) -> dict:
     ev = summary["eval"]
     rows = ["| plan step | success |", "|---|---|"] + [f"| {k} | {v:.2f} |" for k, v in ev["pa_success"].items()]
     png = (out / "curves.png").read_bytes()
@@ -119,23 +141,19 @@ def _metadata(summary: dict, out: Path) -> dict:
 def bc_checkpoint(context: AssetExecutionContext, config: BCCheckpointConfig, storage: Storage) -> MaterializeResult:
     """The TCA policy after behavior cloning on LH_demo (offline phase), with its held-out loss and PA success."""
     from maptca.rag.embedder import Embedder
-    from maptca.train.bc import BCConfig
     from maptca.train.stages import run_bc_stage
 
     partition = context.partition_key
     data = _task_data(storage, partition, config.horizon_factor)
-    bc = BCConfig(epochs=config.epochs, batch_size=config.batch_size, lr=config.lr, obs_noise=config.obs_noise,
-                  seed=config.seed, device=config.device, threads=config.threads)
-    sizes = {"window": config.window, "d_model": config.d_model, "n_heads": config.n_heads,
-             "lh_layers": config.lh_layers}
+    bc, sizes = bc_settings(config)
     out = storage.path("bc_checkpoint", partition)
     summary = run_bc_stage(data, sizes, bc, config.val_fraction, out, storage.path("work", "bc_checkpoint", partition),
-                           storage.tracker(partition), _tags(context, "MAP-TCA/bc", BC_CODE_VERSION),
+                           storage.tracker(partition), training_tags(context, "MAP-TCA/bc", BC_CODE_VERSION),
                            config.eval_episodes, config.eval_seed, Embedder(), num_envs=config.eval_envs,
                            on_epoch_end=lambda e: context.log.info(f"BC epoch {e}/{config.epochs}"))
     context.log.info(f"BC {partition}: val loss {summary['final']['losses/bc_val_loss']:.4f}, "
                      f"PA success {summary['eval']['average_pa_success']:.2f}")
-    return MaterializeResult(metadata=_metadata(summary, out))
+    return MaterializeResult(metadata=training_metadata(summary, out))
 
 
 @asset(partitions_def=variant_partitions, code_version=DAPPO_CODE_VERSION, group_name="policy",
@@ -143,7 +161,6 @@ def bc_checkpoint(context: AssetExecutionContext, config: BCCheckpointConfig, st
 def dappo_checkpoint(context: AssetExecutionContext, config: DAPPOCheckpointConfig,
                      storage: Storage) -> MaterializeResult:
     """The TCA policy fine-tuned online with DA-PPO on R_LLM in parallel envs, from the BC weights."""
-    from maptca.train.dappo import DAPPOConfig
     from maptca.train.stages import METRICS_FILE, run_dappo_stage
 
     partition = context.partition_key
@@ -151,16 +168,11 @@ def dappo_checkpoint(context: AssetExecutionContext, config: DAPPOCheckpointConf
     # the time scale the BC policy learned (run_dappo_stage checks it against the policy file)
     horizon = int(json.loads((bc_dir / METRICS_FILE).read_text())["horizon"])
     data = _task_data(storage, partition, horizon=horizon)
-    ppo = DAPPOConfig(iterations=config.iterations, num_envs=config.num_envs, num_workers=config.num_workers,
-                      rollout_steps=config.rollout_steps, lr=config.lr, update_epochs=config.update_epochs,
-                      minibatch_size=config.minibatch_size, demo_lambda=config.demo_lambda,
-                      demo_decay=config.demo_decay, reward_scale=config.reward_scale,
-                      critic_warmup=config.critic_warmup, target_kl=config.target_kl, seed=config.seed,
-                      device=config.device, threads=config.threads)
+    ppo = ppo_settings(config)
     out = storage.path("dappo_checkpoint", partition)
     summary = run_dappo_stage(data, bc_dir, ppo, out, storage.path("work", "dappo_checkpoint", partition),
-                              storage.tracker(partition), _tags(context, "MAP-TCA", DAPPO_CODE_VERSION),
+                              storage.tracker(partition), training_tags(context, "MAP-TCA", DAPPO_CODE_VERSION),
                               config.eval_episodes, config.eval_seed,
                               on_iteration_end=lambda i: context.log.info(f"DA-PPO iteration {i}/{config.iterations}"))
     context.log.info(f"DA-PPO {partition}: PA success {summary['eval']['average_pa_success']:.2f}")
-    return MaterializeResult(metadata=_metadata(summary, out))
+    return MaterializeResult(metadata=training_metadata(summary, out))

@@ -91,3 +91,55 @@ def _run(policy, spec, seeds, num_envs, num_workers, deterministic, progress, de
                 returns.append(ret[i])
                 lengths.append(length[i])
     return EvalResult(keys, seeds, np.array(done_rows, bool), np.array(returns), np.array(lengths))
+
+
+@dataclass
+class EpisodeTrace:
+    """One evaluation episode step by step, for a recording: what the robot did and how the plan went."""
+
+    task: str
+    seed: int
+    plan_keys: list[str]
+    bodies: list[str]           # the task's bodies, in `body_pos` order
+    qpos: np.ndarray            # (T, 44) robot joints
+    body_pos: np.ndarray        # (T, B, 3)
+    active: list[dict[str, str | None]]   # per step: arm -> the plan step it is on (None: done or waiting)
+    done: np.ndarray            # (T, S) bool: which plan steps had succeeded by then
+    reward: np.ndarray          # (T,)
+
+    @property
+    def success(self) -> bool:
+        return bool(self.done[-1].all())
+
+
+@torch.inference_mode()
+def trace_episode(policy: TCAPolicy, spec: PolicyEnvSpec, seed: int, deterministic: bool = True) -> EpisodeTrace:
+    """Runs one episode in this process (as `evaluate_policy` does, same seed and actions) and keeps its trace."""
+    policy.eval()
+    device = next(policy.parameters()).device
+    env = spec()
+    try:
+        inner = env.env
+        obs, info = env.reset(seed=int(seed))
+        keys = list(info["pa_done"])
+        win = WindowBuffer(obs["va"][None], policy.config.window)
+        va, frames = win.buf, []
+        gen = torch.Generator().manual_seed(0)
+        while True:
+            mean, _ = policy(torch.tensor(va, device=device), torch.tensor(obs["progress"][None], device=device),
+                             torch.tensor(obs["r_now"], device=device))
+            action = mean if deterministic else mean + policy.log_std.exp() * torch.randn(mean.shape, generator=gen)
+            obs, reward, term, trunc, info = env.step(policy.env_action(action)[0].cpu().numpy().astype(np.float64))
+            d = inner.data
+            frames.append((d.qpos[inner.h.robot.qpos].copy(),
+                           np.stack([d.xpos[inner.h.body_id[b]] for b in inner.h.task_bodies]),
+                           {arm: (s.key if (s := inner.active_step(arm)) is not None else None) for arm in ("left", "right")},
+                           np.array([info["pa_done"][k] for k in keys]), float(reward)))
+            if term or trunc:
+                break
+            va = win.push(obs["va"][None], np.zeros(1, bool))
+        return EpisodeTrace(spec.task, int(seed), keys, list(inner.h.task_bodies),
+                            np.stack([f[0] for f in frames]), np.stack([f[1] for f in frames]),
+                            [f[2] for f in frames], np.stack([f[3] for f in frames]), np.array([f[4] for f in frames]))
+    finally:
+        env.close()

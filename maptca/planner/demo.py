@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import mujoco
 import numpy as np
@@ -222,13 +222,21 @@ class LHDemo:
 
 
 def synthesize(task: str, objects: tuple[str, ...], reply: PlannerReply, source: DPASource, seed: int) -> LHDemo:
-    """One LH demo of `reply` on the scene of `task` randomised from `seed`."""
+    """One LH demo of `reply` on the scene of `task` randomised from `seed`, from retargeted DPA episodes."""
+    return record_demo(task, objects, reply, seed, lambda env, rng: RetargetingOperator(env, source, rng))
+
+
+def record_demo(task: str, objects: tuple[str, ...], reply: PlannerReply, seed: int,
+                make_operator: Callable[[BimanualEnv, np.random.Generator], ScriptedOperator]) -> LHDemo:
+    """One whole-task demonstration of `reply`'s plan by the operator `make_operator(env, rng)` builds (the
+    retargeting operator for LH_demo, the teleop module's scripted operator for the LH teleop baseline), with
+    the plan's state and reward as `reply`'s reward spec scores it."""
     steps = to_pa_steps(reply)
     env = BimanualEnv(EnvConfig(task=task, objects=objects, action_mode="task"), plan=steps)
     try:
         reward_fn = env.reward_fn = RewardLLM(reply, env.model)
         env.reset(seed=seed)
-        op = RetargetingOperator(env, source, np.random.default_rng(seed))
+        op = make_operator(env, np.random.default_rng(seed))
         # the plan's state as the policy will see it online, taken at s_t before each step
         op.frame_extras = lambda: {"progress": reward_fn.progress(env.data, env.pa_done),
                                    "reward_now": reward_fn.evaluate(env.data, env.pa_done)[0],
@@ -242,7 +250,8 @@ def synthesize(task: str, objects: tuple[str, ...], reply: PlannerReply, source:
     for t, f in enumerate(ep.frames):
         for key in f.get("checks", {}):
             labels[t, ARMS.index(key.split("/")[0])] = index[key]
-    return LHDemo(seed=seed, success=ep.success, pa_results=dict(ep.pa_results), source_episodes=dict(op.used),
+    return LHDemo(seed=seed, success=ep.success, pa_results=dict(ep.pa_results),
+                  source_episodes=dict(getattr(op, "used", {})),
                   state=np.stack([f["state"] for f in ep.frames]),
                   environment_state=np.stack([f["environment_state"] for f in ep.frames]),
                   action=np.stack([f["action"] for f in ep.frames]), command=np.stack([f["command"] for f in ep.frames]),

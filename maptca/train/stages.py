@@ -81,8 +81,9 @@ def _mlflow_run_id(work: Path, key: str) -> str | None:
 
 def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: float, out_dir: Path, work_dir: Path,
                  tracker: Tracker, tags: dict[str, str], eval_episodes: int, eval_seed0: int, embedder,
-                 num_envs: int = 8, on_epoch_end=None) -> dict:
-    """BC on LH_demo: writes policy.pt, metrics.json and curves.png to `out_dir` atomically; returns the summary."""
+                 num_envs: int = 8, on_epoch_end=None, run_name: str = "bc_checkpoint") -> dict:
+    """BC on LH_demo: writes policy.pt, metrics.json and curves.png to `out_dir` atomically; returns the summary.
+    `run_name`: the MLflow run's name, before ``/<partition>``."""
     episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, [s.arm for s in data.reply.steps])
     policy = build_policy(episodes, data.reply, embed_plan(data.reply, data.objects, embedder), sizes)
     train_eps, val_eps = split_episodes(episodes, val_fraction, config.seed)
@@ -94,7 +95,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     params = {**asdict(config), **{f"tca.{k}": v for k, v in policy.config.to_dict().items()},
               "val_fraction": val_fraction, "train_episodes": len(train_eps), "val_episodes": len(val_eps),
               "train_samples": len(train), "horizon": data.horizon}
-    with tracker.run(f"bc_checkpoint/{data.partition}", tags, params, _mlflow_run_id(work_dir, key)) as run:
+    with tracker.run(f"{run_name}/{data.partition}", tags, params, _mlflow_run_id(work_dir, key)) as run:
         (work_dir / MLFLOW_RUN_FILE).write_text(f"{key} {run.run_id}")
         result = train_bc(policy, train, val, config, work_dir / STATE_FILE, key, metrics=run, on_epoch_end=on_epoch_end)
         ev = evaluate_policy(policy, data.env_spec(S), eval_seeds(eval_episodes, eval_seed0), num_envs=num_envs)
@@ -109,7 +110,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
                                                     "method": "bc"})
             (tmp / METRICS_FILE).write_text(json.dumps(summary, indent=1))
             plot_curves(result.history, "epoch", ["losses/bc_train_loss", "losses/bc_val_loss"], tmp / CURVES_FILE,
-                        f"BC on LH_demo, {data.partition}")
+                        f"BC, {run_name} {data.partition}")
         run.log_artifact(out_dir / POLICY_FILE, "checkpoint")
         run.log_artifact(out_dir / CURVES_FILE, "plots")
     return summary
@@ -117,7 +118,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
 
 def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: Path, work_dir: Path,
                     tracker: Tracker, tags: dict[str, str], eval_episodes: int, eval_seed0: int,
-                    on_iteration_end=None) -> dict:
+                    on_iteration_end=None, run_name: str = "dappo_checkpoint") -> dict:
     """DA-PPO from the BC policy in `bc_dir`: writes policy.pt, metrics.json and curves.png to `out_dir`."""
     policy, meta = load_policy(bc_dir / POLICY_FILE, config.device)
     if meta.get("horizon") != data.horizon:
@@ -132,7 +133,7 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
     spec = data.env_spec(S)
     params = {**asdict(config), "horizon": data.horizon, "demo_samples": len(demos),
               "bc_checkpoint": str(bc_dir / POLICY_FILE)}
-    with tracker.run(f"dappo_checkpoint/{data.partition}", tags, params, _mlflow_run_id(work_dir, key)) as run:
+    with tracker.run(f"{run_name}/{data.partition}", tags, params, _mlflow_run_id(work_dir, key)) as run:
         (work_dir / MLFLOW_RUN_FILE).write_text(f"{key} {run.run_id}")
         result = train_dappo(policy, spec, demos, config, work_dir / STATE_FILE, key, metrics=run,
                              on_iteration_end=on_iteration_end)
@@ -150,7 +151,7 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
             plot_curves(result.history, "global_step", ["charts/episodic_return", "charts/pa_success",
                                                          "losses/value_loss", "losses/demo_loss",
                                                          "losses/policy_loss"], tmp / CURVES_FILE,
-                        f"DA-PPO on R_LLM, {data.partition}")
+                        f"DA-PPO, {run_name} {data.partition}")
         run.log_artifact(out_dir / POLICY_FILE, "checkpoint")
         run.log_artifact(out_dir / CURVES_FILE, "plots")
     return summary

@@ -10,16 +10,13 @@ import os
 from collections import defaultdict
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import rerun as rr
 
 from maptca.data.dpa import load_dpa, read_dpa_meta
 from maptca.data.features import OBS_ENV_STATE, OBS_STATE, REWARD
-from maptca.sim.robot import ARMS, NUM_ACTUATORS, RobotIndex
-from maptca.sim.scene import compile_scene
-
-LINK_COLORS = {"left": (60, 130, 230), "right": (230, 110, 50)}
+from maptca.sim.robot import ARMS, NUM_ACTUATORS
+from maptca.viz.kinematics import LINK_COLORS, RobotKinematics
 
 
 def select_episodes(rows: list[dict], per_pa: int) -> list[dict]:
@@ -38,26 +35,6 @@ def select_episodes(rows: list[dict], per_pa: int) -> list[dict]:
             i += 1
         chosen.extend(picked)
     return sorted(chosen, key=lambda r: r["episode_index"])
-
-
-class _Kinematics:
-    """Robot link positions from joint positions, on the compiled scene of a task."""
-
-    def __init__(self, task: str):
-        self.model = compile_scene(task)
-        self.data = mujoco.MjData(self.model)
-        self.robot = RobotIndex.from_model(self.model)
-        names = [mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in range(self.model.nbody)]
-        self.bodies = {arm: [b for b, n in enumerate(names) if n.startswith(f"{arm}_")] for arm in ARMS}
-        self.segments = {arm: [(int(self.model.body_parentid[b]), b) for b in ids
-                               if int(self.model.body_parentid[b]) in ids] for arm, ids in self.bodies.items()}
-
-    def links(self, qpos: np.ndarray) -> dict[str, np.ndarray]:
-        """Per arm: (n_links, 2, 3) segments from each body to its child."""
-        self.data.qpos[self.robot.qpos] = qpos
-        mujoco.mj_kinematics(self.model, self.data)
-        x = self.data.xpos
-        return {arm: np.array([[x[p], x[c]] for p, c in segs]) for arm, segs in self.segments.items()}
 
 
 def write_dpa_recording(dataset_root: str | Path, out_path: str | Path, per_pa: int = 2) -> dict:
@@ -80,11 +57,11 @@ def write_dpa_recording(dataset_root: str | Path, out_path: str | Path, per_pa: 
     tmp = out_path.with_name(f".{out_path.name}.tmp-{os.getpid()}")
     rec = rr.RecordingStream("maptca_dpa")
     rec.save(str(tmp))
-    kin: dict[str, _Kinematics] = {}
+    kin: dict[str, RobotKinematics] = {}
     step = 0
     try:
         for row in chosen:
-            k = kin.setdefault(row["task"], _Kinematics(row["task"]))
+            k = kin.setdefault(row["task"], RobotKinematics(row["task"]))
             idx = np.flatnonzero(episode_of == row["episode_index"])
             title = f"episode {row['episode_index']}: {row['language']} ({row['task']}, seed {row['seed']})"
             for t, i in enumerate(idx):

@@ -1,0 +1,1 @@
+"""The paper's baselines: the LH teleoperation demos, the hand-written rewards, and how TCA and DA-MAT use them."""
