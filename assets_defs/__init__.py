@@ -5,6 +5,8 @@ Imports go one way: ``pipelines -> assets_defs -> maptca``; nothing in ``maptca`
 
 from __future__ import annotations
 
+from assets_defs.baselines import damat_checkpoint, lh_teleop_dataset, tca_checkpoint
+from assets_defs.evaluation import daily_reevaluation, eval_report, reevaluation_job, table_ii
 from assets_defs.lh_demo import lh_demo, lh_demo_sound, lh_demo_success_rate
 from assets_defs.pa_dataset import pa_dataset, pa_dataset_integrity
 from assets_defs.partitions import variant_partitions
@@ -14,8 +16,11 @@ from assets_defs.resources import Storage
 from assets_defs.scene import scene
 from assets_defs.training import bc_checkpoint, dappo_checkpoint
 
-ALL_ASSETS = [scene, pa_dataset, d_rag, lh_plan, r_llm, lh_demo, bc_checkpoint, dappo_checkpoint]
+ALL_ASSETS = [scene, pa_dataset, d_rag, lh_plan, r_llm, lh_demo, bc_checkpoint, dappo_checkpoint, lh_teleop_dataset,
+              tca_checkpoint, damat_checkpoint, eval_report, table_ii]
+SCHEDULES = [daily_reevaluation]
+JOBS = [reevaluation_job]
 ALL_CHECKS = [pa_dataset_integrity, lh_plan_valid, r_llm_rises, lh_demo_sound, lh_demo_success_rate]
 
-__all__ = ["ALL_ASSETS", "ALL_CHECKS", "Storage", "bc_checkpoint", "d_rag", "dappo_checkpoint", "lh_demo", "lh_demo_sound", "lh_demo_success_rate", "lh_plan", "lh_plan_valid", "pa_dataset",
+__all__ = ["ALL_ASSETS", "ALL_CHECKS", "JOBS", "SCHEDULES", "damat_checkpoint", "eval_report", "lh_teleop_dataset", "table_ii", "tca_checkpoint", "Storage", "bc_checkpoint", "d_rag", "dappo_checkpoint", "lh_demo", "lh_demo_sound", "lh_demo_success_rate", "lh_plan", "lh_plan_valid", "pa_dataset",
            "pa_dataset_integrity", "r_llm", "r_llm_rises", "scene", "variant_partitions"]

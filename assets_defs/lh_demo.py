@@ -35,6 +35,18 @@ class LHDemoConfig(Config):
     seed: int = Field(default=0, description="seed of the first attempt's scene")
 
 
+def collect_demos_until(record, config: LHDemoConfig, log) -> list:
+    """`record(seed)` on seeds from `config.seed` until `config.demos` succeeded or `config.max_tries` ran."""
+    demos = []
+    for k in range(config.max_tries):
+        d = record(config.seed + k)
+        demos.append(d)
+        log.info(f"demo {k + 1}: success={d.success}, {len(d.reward)} frames")
+        if sum(x.success for x in demos) >= config.demos:
+            break
+    return demos
+
+
 @asset(partitions_def=variant_partitions, code_version=LH_DEMO_CODE_VERSION, group_name="planner",
        kinds={"lerobot"}, deps=[lh_plan, r_llm, pa_dataset])
 def lh_demo(context: AssetExecutionContext, config: LHDemoConfig, storage: Storage) -> MaterializeResult:
@@ -43,13 +55,7 @@ def lh_demo(context: AssetExecutionContext, config: LHDemoConfig, storage: Stora
     task, objects = variant(partition)
     reply = _load_reply(str(storage.path("planner", partition)))
     source = DPASource.load(latest_path(context, pa_dataset.key))
-    demos = []
-    for k in range(config.max_tries):
-        d = synthesize(task, objects, reply, source, seed=config.seed + k)
-        demos.append(d)
-        context.log.info(f"demo {k + 1}: success={d.success}, {len(d.reward)} frames")
-        if sum(x.success for x in demos) >= config.demos:
-            break
+    demos = collect_demos_until(lambda seed: synthesize(task, objects, reply, source, seed=seed), config, context.log)
     wins = sum(d.success for d in demos)
     env = planning_scene(task, objects)
     bodies = list(env.h.task_bodies)

@@ -43,6 +43,23 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def _with_baselines(ops: dict[str, Any], evaluation: dict[str, Any]) -> dict[str, Any]:
+    """`ops` plus the baselines' sections, copied from MAP-TCA's (the same demo count and training budget)."""
+    ops = copy.deepcopy(ops)
+    ops["lh_teleop_dataset"] = copy.deepcopy(ops["lh_demo"])
+    training = {"bc": ops["bc_checkpoint"]["config"], "dappo": ops["dappo_checkpoint"]["config"]}
+    for name in ("tca_checkpoint", "damat_checkpoint"):
+        ops[name] = {"config": copy.deepcopy(training)}
+    ops["eval_report"] = {"config": evaluation}
+    return ops
+
+
+for _name, _evaluation in (("smoke", {"episodes": 2, "num_envs": 2, "record_episodes": 1}),
+                           ("default", {"episodes": 25, "num_envs": 8, "record_episodes": 3}),
+                           ("paper", {"episodes": 25, "num_envs": 25, "num_workers": 8, "record_episodes": 3})):
+    PRESETS[_name]["ops"] = _with_baselines(PRESETS[_name]["ops"], _evaluation)
+
+
 def run_config(preset: str) -> dict[str, Any]:
     """A fresh copy of the run config of `preset` (callers may edit it freely)."""
     if preset not in PRESETS:

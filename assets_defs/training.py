@@ -19,8 +19,10 @@ from maptca.sim.tasks import variant
 POLICY_MODULES = ("maptca.policy.tca", "maptca.policy.config", "maptca.policy.features", "maptca.policy.action",
                   "maptca.policy.runtime", "maptca.train.demos", "maptca.train.build", "maptca.train.losses",
                   "maptca.train.checkpoint", "maptca.train.stages", "maptca.eval.rollout", "maptca.tracking")
-BC_CODE_VERSION = code_version_of(*POLICY_MODULES, "maptca.train.bc")
-DAPPO_CODE_VERSION = code_version_of(*POLICY_MODULES, "maptca.train.dappo", "maptca.sim.vector")
+BC_MODULES = (*POLICY_MODULES, "maptca.train.bc")
+DAPPO_MODULES = (*POLICY_MODULES, "maptca.train.dappo", "maptca.sim.vector")
+BC_CODE_VERSION = code_version_of(*BC_MODULES)
+DAPPO_CODE_VERSION = code_version_of(*DAPPO_MODULES)
 
 
 def _device(v: str) -> str:

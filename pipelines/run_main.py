@@ -1,7 +1,7 @@
 """Materializes every asset for every scene variant against the persistent Dagster instance at $DAGSTER_HOME.
 
     python -m pipelines.run_main --preset default [--partitions lh1 lh3] [--set pa_dataset.rounds=3]
-        [--output-root outputs] [--datasets-root datasets] [--force]
+        [--output-root outputs] [--datasets-root datasets] [--only eval_report table_ii] [--force]
 
 Incremental: an asset is recomputed (for a partition) only when it has no materialization there yet, when its
 code version or its config (preset section plus resource config) changed since, when the artifact its
@@ -26,7 +26,7 @@ from typing import Any
 from dagster import AssetKey, AssetRecordsFilter, AssetSelection, DagsterInstance, materialize
 
 from assets_defs import ALL_ASSETS, ALL_CHECKS, Storage
-from assets_defs.partitions import variant_partitions
+from assets_defs.partitions import seen_task, variant_partitions
 from assets_defs.presets import PRESETS, run_config
 
 CODE_VERSION_TAG = "dagster/code_version"
@@ -68,9 +68,9 @@ def _upstream(key: AssetKey) -> tuple[AssetKey, ...]:
     return tuple(d.asset_key for d in spec.deps)
 
 
-def stages() -> list[tuple[bool, list[AssetKey]]]:
-    """The asset keys in dependency order, cut into runs of (partitioned?, keys): each stage runs once
-    (unpartitioned) or once per partition, after the stages it depends on."""
+def stages() -> list[tuple[Any, list[AssetKey]]]:
+    """The asset keys in dependency order, cut into runs of (partitions definition or None, keys): each stage
+    runs once (unpartitioned) or once per partition of its definition, after the stages it depends on."""
     by_key, order, seen = _assets_by_key(), [], set()
 
     def visit(k: AssetKey) -> None:
@@ -84,14 +84,32 @@ def stages() -> list[tuple[bool, list[AssetKey]]]:
 
     for k in by_key:
         visit(k)
-    out: list[tuple[bool, list[AssetKey]]] = []
+    out: list[tuple[Any, list[AssetKey]]] = []
     for k in order:
-        partitioned = by_key[k].partitions_def is not None
-        if out and out[-1][0] == partitioned:
+        pdef = by_key[k].partitions_def
+        if out and out[-1][0] == pdef:
             out[-1][1].append(k)
         else:
-            out.append((partitioned, [k]))
+            out.append((pdef, [k]))
     return out
+
+
+def stage_partitions(pdef, partitions: Sequence[str]) -> list[str | None]:
+    """The partitions of a stage for the requested scene variants: [None] unpartitioned; the variants
+    themselves; or, for the seen-task definition of the baselines, the seen tasks they belong to."""
+    if pdef is None:
+        return [None]
+    keys = pdef.get_partition_keys()
+    if all(p in keys for p in partitions):
+        return [k for k in keys if k in partitions]
+    return [k for k in keys if k in {seen_task(p) for p in partitions}]
+
+
+def _upstream_partition(pdef, partition: str | None) -> str | None:
+    """The partition of an upstream asset (definition `pdef`) that a partition downstream reads."""
+    if pdef is None or partition is None:
+        return None
+    return partition if partition in pdef.get_partition_keys() else seen_task(partition)
 
 
 def _latest(instance: DagsterInstance, key: AssetKey, partition: str | None):
@@ -120,8 +138,7 @@ def _is_stale(instance: DagsterInstance, key: AssetKey, partition: str | None, h
         if up not in by_key:
             continue
         # a partitioned upstream of an unpartitioned asset counts with its newest partition
-        up_partition = partition if by_key[up].partitions_def is not None else None
-        up_record = _latest(instance, up, up_partition)
+        up_record = _latest(instance, up, _upstream_partition(by_key[up].partitions_def, partition))
         if up_record is not None and up_record.timestamp > record.timestamp:
             return True
     return False
@@ -129,11 +146,12 @@ def _is_stale(instance: DagsterInstance, key: AssetKey, partition: str | None, h
 
 def run(preset: str, partitions: Sequence[str] | None = None, output_root: str = "outputs",
         force: bool = False, log_level: str = "WARNING", datasets_root: str = "datasets",
-        overrides: Sequence[str] = ()) -> dict[str, list[str]]:
+        overrides: Sequence[str] = (), only: Sequence[str] = ()) -> dict[str, list[str]]:
     """Materializes what is stale, stage by stage; returns {partition or "-": materialized asset keys}.
 
     Unpartitioned assets are listed under ``"-"``. `overrides` are ``"asset.field=value"`` settings on top of
-    the preset (value parsed as JSON, else a string). `log_level` is the Dagster console logger's level (all
+    the preset (value parsed as JSON, else a string). `only` restricts the run to these assets (what is stale
+    among them; their upstream assets are used as they are on disk). `log_level` is the Dagster console logger's level (all
     events still land in the instance and the UI).
     """
     config = apply_overrides(run_config(preset), overrides)
@@ -142,17 +160,23 @@ def run(preset: str, partitions: Sequence[str] | None = None, output_root: str =
     bad = [p for p in partitions if p not in variant_partitions.get_partition_keys()]
     if bad:
         raise ValueError(f"unknown partitions {bad}; valid partitions: {variant_partitions.get_partition_keys()}")
+    known = {k.to_user_string() for a in ALL_ASSETS for k in a.keys}
+    unknown = sorted(set(only) - known)
+    if unknown:
+        raise ValueError(f"unknown assets {unknown} in only; valid assets: {sorted(known)}")
     ensure_dagster_home()
     instance = DagsterInstance.get()
     storage = Storage(root=output_root, datasets_root=datasets_root)
     hashes = config_hashes(config, storage)
     tags = {"maptca/preset": preset, CONFIG_TAG: json.dumps(hashes, sort_keys=True)}
     done: dict[str, list[str]] = {}
-    for partitioned, keys in stages():
-        for partition in (partitions if partitioned else [None]):
+    for pdef, keys in stages():
+        for partition in stage_partitions(pdef, partitions):
             label = partition or UNPARTITIONED
             stale: list[AssetKey] = []
             for k in keys:   # in dependency order: downstream of a stale key in this stage is stale too
+                if only and k.to_user_string() not in only:
+                    continue
                 if force or _is_stale(instance, k, partition, hashes) or any(u in stale for u in _upstream(k)):
                     stale.append(k)
             done.setdefault(label, [])
@@ -186,7 +210,11 @@ def apply_overrides(config: dict[str, Any], overrides: Sequence[str]) -> dict[st
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
-        config.setdefault("ops", {}).setdefault(op, {}).setdefault("config", {})[field] = value
+        node = config.setdefault("ops", {}).setdefault(op, {}).setdefault("config", {})
+        *sections, leaf = field.split(".")   # "tca_checkpoint.bc.epochs=3": a field of a nested section
+        for section in sections:
+            node = node.setdefault(section, {})
+        node[leaf] = value
     return config
 
 
@@ -204,11 +232,24 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--datasets-root", default="datasets", help="LeRobot dataset root (the Storage resource)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="ASSET.FIELD=VALUE",
                         help="override one config field of the preset, e.g. --set pa_dataset.rounds=3")
+    parser.add_argument("--only", nargs="+", default=(), metavar="ASSET",
+                        help="materialize only these assets (if stale), e.g. --only eval_report table_ii")
     parser.add_argument("--force", action="store_true", help="recompute everything, even what is up to date")
     parser.add_argument("--log-level", default="WARNING", help="Dagster console log level (e.g. INFO, DEBUG)")
     args = parser.parse_args(argv)
     run(args.preset, args.partitions, args.output_root, args.force, args.log_level, args.datasets_root,
-        args.overrides)
+        args.overrides, args.only)
+    print_results(args.output_root)
+
+
+def print_results(output_root: str) -> None:
+    """Where to look after a run: Table II, the MLflow store, the two UIs."""
+    root = Path(output_root).resolve()
+    table = root / "table_ii" / "table_ii.md"
+    print(f"\nTable II: {table if table.exists() else '(not materialized yet)'}"
+          f"\nEvaluation reports and rerun recordings: {root / 'eval_report'}/<variant>/"
+          f"\nMLflow store: {root / 'mlflow'} (make mlflow-ui, then http://127.0.0.1:5000)"
+          f"\nDagster UI: make dev (http://127.0.0.1:3000); both at once: make ui")
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ from dagster import DagsterInstance, Definitions, materialize
 
 from assets_defs import Storage
 from assets_defs.code_version import code_version_of
+from assets_defs.partitions import task_partitions, variant_partitions
 from assets_defs.presets import PRESETS, run_config
 from assets_defs.scene import MJB_NAME, XML_NAME, scene
 from maptca.sim.robot import NUM_ACTUATORS
@@ -89,4 +90,16 @@ def test_run_main_rejects_bad_input(tmp_path, monkeypatch):
 def test_stages_follow_dependencies():
     order = [k.to_user_string() for _, keys in run_main.stages() for k in keys]
     assert order.index("scene") < order.index("pa_dataset")
-    assert [p for p, _ in run_main.stages()][:2] == [True, False]
+    assert [p for p, _ in run_main.stages()][:2] == [variant_partitions, None]
+    # the baselines (seen tasks) train before the evaluation that reads them, which comes before table_ii
+    for early, late in (("lh_teleop_dataset", "tca_checkpoint"), ("tca_checkpoint", "eval_report"),
+                        ("damat_checkpoint", "eval_report"), ("dappo_checkpoint", "eval_report"),
+                        ("eval_report", "table_ii")):
+        assert order.index(early) < order.index(late)
+
+
+def test_stage_partitions_map_variants_to_seen_tasks():
+    assert run_main.stage_partitions(None, ["lh1"]) == [None]
+    assert run_main.stage_partitions(variant_partitions, ["lh1_unseen", "lh3"]) == ["lh3", "lh1_unseen"]
+    # an unseen variant needs the baselines of its seen task (evaluated there without retraining)
+    assert run_main.stage_partitions(task_partitions, ["lh1_unseen", "lh3"]) == ["lh1", "lh3"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -10,12 +11,14 @@ import time
 from pathlib import Path
 
 import pytest
+from mlflow.tracking import MlflowClient
 from dagster import AssetCheckKey, AssetKey, DagsterInstance
 
 from assets_defs.pa_dataset import _content_hash
 from maptca.data.dpa import read_dpa_meta
 from maptca.data.integrity import check_dpa
 from maptca.data.sessions import covered_pairs
+from maptca.tracking import Tracker
 from pipelines import run_main
 
 REPO = Path(__file__).resolve().parents[1]
@@ -48,24 +51,46 @@ def _kill_during_dataset_write(env: dict, args: list[str], datasets: Path, timeo
         proc.wait(timeout=30)
 
 
+def _sorted(done: dict[str, list[str]]) -> dict[str, list[str]]:
+    return {k: sorted(v) for k, v in done.items()}
+
+
 def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
     home, out, datasets = tmp_path / "home", tmp_path / "out", tmp_path / "datasets"
     monkeypatch.setenv("DAGSTER_HOME", str(home))
     kw = {"output_root": str(out), "datasets_root": str(datasets)}
     root = datasets / "maptca" / "dpa"
 
-    first = run_main.run("smoke", ["lh1"], **kw)
-    # the partitioned stage after the DPA: the plan, its reward, the LH demos and the policy trained on them
-    downstream = ["bc_checkpoint", "dappo_checkpoint", "lh_demo", "lh_plan", "r_llm"]
-    assert first == {"lh1": ["scene", *downstream], "-": ["d_rag", "pa_dataset"]}
+    first = _sorted(run_main.run("smoke", ["lh1"], **kw))
+    # the partitioned stage after the DPA: the plan, its reward, the LH demos, the policy trained on them and
+    # its evaluation (with Table II after it); the baselines, which never read the DPA, train on lh1 too
+    downstream = ["bc_checkpoint", "dappo_checkpoint", "eval_report", "lh_demo", "lh_plan", "r_llm"]
+    baselines = ["damat_checkpoint", "lh_teleop_dataset", "tca_checkpoint"]
+    assert first == {"lh1": sorted(["scene", *downstream, *baselines]), "-": ["d_rag", "pa_dataset", "table_ii"]}
     assert (out / "bc_checkpoint" / "lh1" / "policy.pt").exists()
     assert (out / "dappo_checkpoint" / "lh1" / "policy.pt").exists()
     instance = DagsterInstance.get()
     assert _check_passed(instance)
     episodes_1, hash_1 = read_dpa_meta(root)[0]["summary"]["total_episodes"], _content_hash(root)
 
+    # Table II with the three methods, their recordings, one MLflow evaluation run per method
+    table = json.loads((out / "table_ii" / "table_ii.json").read_text())
+    assert list(table["partitions"]) == ["lh1"]
+    assert list(table["partitions"]["lh1"]["cells"]) == ["DA-MAT", "TCA", "MAP-TCA"]
+    assert all(c["n"] == 2 for cells in table["partitions"]["lh1"]["cells"].values() for c in cells)
+    assert sorted(f.name for f in (out / "eval_report" / "lh1" / "recordings").glob("*.rrd")) == [
+        "da-mat.rrd", "map-tca.rrd", "tca.rrd"]
+    tracker = Tracker(out / "mlflow", "maptca/lh1")
+    client = MlflowClient(tracker.uri)
+    runs = client.search_runs([client.get_experiment_by_name("maptca/lh1").experiment_id], "tags.kind = 'evaluation'")
+    assert sorted(r.data.tags["method"] for r in runs) == ["DA-MAT", "MAP-TCA", "TCA"]
+    assert all("eval/table_average" in r.data.metrics for r in runs)
+
     # nothing changed: nothing recomputed
     assert run_main.run("smoke", ["lh1"], **kw) == {"lh1": [], "-": []}
+    # only the evaluation episode count changed: only the evaluation reruns
+    assert _sorted(run_main.run("smoke", ["lh1"], overrides=["eval_report.episodes=1"], **kw)) == {
+        "lh1": ["eval_report"], "-": ["table_ii"]}
 
     # a run that would grow the dataset, killed while lerobot writes it: the previous dataset is intact
     env = {**os.environ, "DAGSTER_HOME": str(home)}
@@ -78,8 +103,8 @@ def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
 
     # only the episode count changed: pa_dataset and what depends on it (down to both policy checkpoints) are
     # recomputed, the scene is not; the killed write's temp folder is cleared
-    third = run_main.run("smoke", ["lh1"], overrides=["pa_dataset.rounds=2"], **kw)
-    assert third == {"lh1": downstream, "-": ["d_rag", "pa_dataset"]}
+    third = _sorted(run_main.run("smoke", ["lh1"], overrides=["pa_dataset.rounds=2"], **kw))
+    assert third == {"lh1": downstream, "-": ["d_rag", "pa_dataset", "table_ii"]}
     assert not list((datasets / "maptca").glob(".dpa.*"))
     meta, _ = read_dpa_meta(root)
     assert meta["config"]["rounds"] == 2 and meta["summary"]["total_episodes"] > episodes_1
