@@ -23,6 +23,7 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.dataset_recording --quick
 	$(PY) -m benchmarks.planner --quick
 	$(PY) -m benchmarks.training --quick
+	$(PY) -m benchmarks.evaluation --quick
 
 dev: $(STAMP)
 	DAGSTER_HOME=$(CURDIR)/.dagster_home $(VENV)/bin/dagster dev -m pipelines.definitions

@@ -6,6 +6,7 @@ re-evaluation schedule that reruns only these two on a fresh seed set."""
 import base64
 import datetime as dt
 import json
+import os
 import re
 from pathlib import Path
 
@@ -35,7 +36,8 @@ class EvalReportConfig(Config):
     episodes: int = Field(default=25, ge=1, description="episodes per method (the paper: 25)")
     seed: int = Field(default=DEFAULT_SEED, ge=0, description="first seed of the shared seed set")
     num_envs: int = Field(default=8, ge=1, description="episodes run at once")
-    num_workers: int = Field(default=2, ge=0, description="env processes, this one included (0: all here)")
+    num_workers: int = Field(default=-1, ge=-1, description="env processes, this one included (0: all in this "
+                             "one; -1: one per core of this machine)")
     record_episodes: int = Field(default=3, ge=0, description="episodes per method in the rerun recording")
     device: str = "cpu"
 
@@ -94,12 +96,13 @@ def eval_report(context: AssetExecutionContext, config: EvalReportConfig, storag
     if missing:
         raise FileNotFoundError(f"eval_report {partition}: checkpoints missing (materialize them first): {missing}")
     tracker = storage.tracker(partition)
+    workers = config.num_workers if config.num_workers >= 0 else min(os.cpu_count() or 1, config.num_envs)
     reports, recordings = {}, {}
     with storage.atomic_dir("eval_report", partition) as tmp:
         for ck in checkpoints:
             context.log.info(f"evaluating {ck.method} on {partition}: {len(seeds)} episodes")
             report, _, traces = evaluate_method(ck, partition, task, objects, seeds, config.num_envs,
-                                                config.num_workers, config.device, config.record_episodes)
+                                                workers, config.device, config.record_episodes)
             if traces:
                 rec = write_eval_recording([(f"{ck.method} {partition}", t) for t in traces],
                                            tmp / "recordings" / f"{_metric(ck.method)}.rrd")

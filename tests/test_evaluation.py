@@ -136,3 +136,47 @@ def test_reevaluation_schedule_selects_only_evaluation_assets_on_fresh_seeds():
         assert all(set(r.run_config["ops"]) == {"eval_report"} for r in requests)
     assert len(seeds) == 2
     assert defs.get_schedule_def("daily_reevaluation").cron_schedule == "0 3 * * *"
+
+
+def test_rerun_recording_marks_when_each_pa_succeeded(tmp_path):
+    """A scripted episode whose left move fails, traced as evaluation traces it and written as a recording:
+    the recording's per-PA series and text log say which PAs succeeded, and when."""
+    import rerun as rr
+
+    from maptca.eval.rollout import EpisodeTrace
+    from maptca.viz.rerun_eval import write_eval_recording
+
+    env = BimanualEnv(EnvConfig(task="lh1", action_mode="task"), plan=reference_plan("lh1"))
+    frames = []
+
+    def capture():
+        d = env.data
+        frames.append((d.qpos[env.h.robot.qpos].copy(), np.stack([d.xpos[env.h.body_id[b]] for b in env.h.task_bodies]),
+                       {a: (s.key if (s := env.active_step(a)) else None) for a in ("left", "right")},
+                       np.array([env.pa_done[k] for k in LH1_KEYS])))
+        return {}
+
+    try:
+        env.reset(seed=0)
+        _LetsGoMidMove(env, frame_extras=capture).run_steps(reference_plan("lh1"))
+        bodies = list(env.h.task_bodies)
+    finally:
+        env.close()
+    trace = EpisodeTrace("lh1", 0, LH1_KEYS, bodies, np.stack([f[0] for f in frames]), np.stack([f[1] for f in frames]),
+                         [f[2] for f in frames], np.stack([f[3] for f in frames]), np.zeros(len(frames)))
+    out = write_eval_recording([("scripted lh1", trace)], tmp_path / "rec" / "scripted.rrd")
+    assert out["frames"] == len(frames) and not list((tmp_path / "rec").glob(".*tmp*"))
+    table = rr.dataframe.load_recording(out["path"]).view(index="step", contents="/**").select().read_all()
+
+    def series(entity: str) -> np.ndarray:
+        col = table.column(f"/{entity}:Scalars:scalars").to_pylist()
+        return np.array([v[0] for v in col if v is not None])
+
+    lift, move = series("plan/left/lift/obj_a"), series("plan/left/move/obj_a")
+    assert len(lift) == len(frames) and lift[0] == 0 and lift[-1] == 1   # marked once it succeeded
+    assert move.max() == 0
+    # the left arm was on grasp, lift, move in turn, and the env keeps it on the failed move (index 2)
+    assert {0.0, 1.0, 2.0} <= set(series("active/left")) and 3.0 not in set(series("active/left"))
+    texts = [t[0] for t in table.column("/episode:TextLog:text").to_pylist() if t]
+    assert "left/lift/obj_a succeeded" in texts
+    assert any(t.startswith("scripted lh1: failed:") and "left/move/obj_a" in t for t in texts)
