@@ -9,11 +9,12 @@ from dagster import AssetExecutionContext, Config, MaterializeResult, MetadataVa
 from pydantic import Field
 
 from assets_defs.code_version import code_version_of
-from assets_defs.lh_demo import LHDemoConfig, collect_demos_until
+from assets_defs.lh_demo import LHDemoConfig, collect_demos_until, lh_dataset_check
 from assets_defs.partitions import task_partitions
 from assets_defs.resources import Storage
 from assets_defs.training import (BC_MODULES, DAPPO_MODULES, BCCheckpointConfig, DAPPOCheckpointConfig,
-                                  bc_settings, ppo_settings, training_metadata, training_tags)
+                                  bc_settings, policy_file_check, ppo_settings, training_metadata,
+                                  training_tags)
 from maptca.sim.tasks import TASKS
 
 TELEOP_CODE_VERSION = code_version_of("maptca.baselines.teleop", "maptca.baselines.handwritten", "maptca.planner.demo",
@@ -115,3 +116,12 @@ def damat_checkpoint(context: AssetExecutionContext, config: BaselineCheckpointC
     """The DA-MAT baseline: the same transformer without language or plan context (observations only), BC then
     DA-PPO with the demonstration-gradient loss (eq. 5) on the hand-written reward."""
     return _train_baseline(context, config, storage, "damat_checkpoint", "DA-MAT", use_context=False)
+
+
+tca_checkpoint_loads = policy_file_check(tca_checkpoint, lambda s, t: s.path("tca_checkpoint", t, "dappo", "policy.pt"),
+                                         "tca_checkpoint_loads")
+damat_checkpoint_loads = policy_file_check(damat_checkpoint,
+                                           lambda s, t: s.path("damat_checkpoint", t, "dappo", "policy.pt"),
+                                           "damat_checkpoint_loads")
+lh_teleop_dataset_sound = lh_dataset_check(lh_teleop_dataset, teleop_root, "lh_teleop_dataset_sound",
+                                           "teleop demo")

@@ -74,32 +74,43 @@ def lh_demo(context: AssetExecutionContext, config: LHDemoConfig, storage: Stora
     })
 
 
-@asset_check(asset=lh_demo, blocking=True,
-             description="loads with lerobot; every kept demo met all its PAs' success conditions and R_LLM rose")
-def lh_demo_sound(context: AssetCheckExecutionContext, storage: Storage) -> AssetCheckResult:
-    problems, episodes = [], 0
-    for partition in check_partitions(context, lh_demo.key):
-        root = storage.dataset_path(f"maptca/lh_demo_{partition}")
-        try:
-            ds = load_lerobot(root)
-            meta = json.loads((root / LH_META).read_text())
-        except Exception as e:  # noqa: BLE001 - any failure to load is the finding
-            problems.append(f"{partition}: does not load: {type(e).__name__}: {e}")
-            continue
-        episodes += ds.num_episodes
-        kept = [d for d in meta["demos"] if d["success"]]
-        if ds.num_episodes != len(kept):
-            problems.append(f"{partition}: {ds.num_episodes} episodes on disk, {len(kept)} successful demos in the "
-                            "metadata")
-        data = ds.hf_dataset.with_format("numpy")
-        ep, r = np.asarray(data["episode_index"]).reshape(-1), np.stack(data[REWARD]).reshape(-1)
-        for e in np.unique(ep):
-            rises, first, last = reward_rises(r[ep == e])
-            if not rises:
-                problems.append(f"{partition} episode {int(e)}: R_LLM does not rise ({first:.2f} -> {last:.2f})")
-    return AssetCheckResult(passed=not problems, severity=AssetCheckSeverity.ERROR,
-                            metadata={"problems": MetadataValue.md("\n".join(f"- {p}" for p in problems) or "none"),
-                                      "episodes": episodes})
+def lh_dataset_check(assets_def, root_of, name: str, what: str):
+    """A blocking asset check on a dataset of whole-task demos in LH_demo's format (`root_of(storage, partition)`):
+    it loads with lerobot, holds exactly the successful demos its metadata lists, and each one's reward rose."""
+
+    @asset_check(asset=assets_def, name=name, blocking=True,
+                 description=f"loads with lerobot; every kept {what} met all its PAs' success conditions and its "
+                             "reward rose")
+    def _check(context: AssetCheckExecutionContext, storage: Storage) -> AssetCheckResult:
+        problems, episodes = [], 0
+        for partition in check_partitions(context, assets_def.key):
+            root = root_of(storage, partition)
+            try:
+                ds = load_lerobot(root)
+                meta = json.loads((root / LH_META).read_text())
+            except Exception as e:  # noqa: BLE001 - any failure to load is the finding
+                problems.append(f"{partition}: does not load: {type(e).__name__}: {e}")
+                continue
+            episodes += ds.num_episodes
+            kept = [d for d in meta["demos"] if d["success"]]
+            if ds.num_episodes != len(kept):
+                problems.append(f"{partition}: {ds.num_episodes} episodes on disk, {len(kept)} successful demos in "
+                                "the metadata")
+            data = ds.hf_dataset.with_format("numpy")
+            ep, r = np.asarray(data["episode_index"]).reshape(-1), np.stack(data[REWARD]).reshape(-1)
+            for e in np.unique(ep):
+                rises, first, last = reward_rises(r[ep == e])
+                if not rises:
+                    problems.append(f"{partition} episode {int(e)}: the reward does not rise ({first:.2f} -> {last:.2f})")
+        return AssetCheckResult(passed=not problems, severity=AssetCheckSeverity.ERROR,
+                                metadata={"problems": MetadataValue.md("\n".join(f"- {p}" for p in problems) or "none"),
+                                          "episodes": episodes})
+
+    return _check
+
+
+lh_demo_sound = lh_dataset_check(lh_demo, lambda storage, p: storage.dataset_path(f"maptca/lh_demo_{p}"),
+                                 "lh_demo_sound", "LH demo")
 
 
 @asset_check(asset=lh_demo, blocking=False, description=f"demo success rate >= {SUCCESS_TARGET}")

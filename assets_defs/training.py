@@ -6,11 +6,13 @@ import base64
 import json
 from pathlib import Path
 
-from dagster import AssetExecutionContext, Config, MaterializeResult, MetadataValue, asset
+from dagster import (AssetCheckExecutionContext, AssetCheckResult, AssetCheckSeverity, AssetExecutionContext, Config,
+                     MaterializeResult, MetadataValue, asset, asset_check)
 from pydantic import Field, field_validator
 
 from assets_defs.code_version import code_version_of
 from assets_defs.lh_demo import lh_demo
+from assets_defs.lineage import check_partitions
 from assets_defs.partitions import variant_partitions
 from assets_defs.planner import _load_reply, lh_plan, r_llm
 from assets_defs.resources import Storage
@@ -178,3 +180,33 @@ def dappo_checkpoint(context: AssetExecutionContext, config: DAPPOCheckpointConf
                               on_iteration_end=lambda i: context.log.info(f"DA-PPO iteration {i}/{config.iterations}"))
     context.log.info(f"DA-PPO {partition}: PA success {summary['eval']['average_pa_success']:.2f}")
     return MaterializeResult(metadata=training_metadata(summary, out))
+
+
+def policy_file_check(assets_def, policy_file, name: str):
+    """A blocking asset check: every materialized partition's policy file loads as a TCA policy (a corrupted,
+    truncated or foreign file fails it, naming the file, and stops what would read it in the same run)."""
+
+    @asset_check(asset=assets_def, name=name, blocking=True,
+                 description="the policy checkpoint of every materialized partition loads (format, weights, config)")
+    def _check(context: AssetCheckExecutionContext, storage: Storage) -> AssetCheckResult:
+        from maptca.train.checkpoint import CheckpointError, load_policy
+
+        problems, checked = [], 0
+        for partition in check_partitions(context, assets_def.key):
+            path = policy_file(storage, partition)
+            checked += 1
+            try:
+                load_policy(path)
+            except (CheckpointError, FileNotFoundError, OSError) as e:
+                problems.append(f"{partition}: {e}")
+        return AssetCheckResult(passed=not problems, severity=AssetCheckSeverity.ERROR,
+                                metadata={"problems": MetadataValue.md("\n".join(f"- {p}" for p in problems) or "none"),
+                                          "checked": checked})
+
+    return _check
+
+
+bc_checkpoint_loads = policy_file_check(bc_checkpoint, lambda s, p: s.path("bc_checkpoint", p, "policy.pt"),
+                                        "bc_checkpoint_loads")
+dappo_checkpoint_loads = policy_file_check(dappo_checkpoint, lambda s, p: s.path("dappo_checkpoint", p, "policy.pt"),
+                                           "dappo_checkpoint_loads")

@@ -12,9 +12,11 @@ from pathlib import Path
 
 import pytest
 from mlflow.tracking import MlflowClient
-from dagster import AssetCheckKey, AssetKey, DagsterInstance
+from dagster import AssetCheckKey, AssetKey, AssetSelection, DagsterInstance, materialize
 
+from assets_defs import ALL_ASSETS, ALL_CHECKS, Storage
 from assets_defs.pa_dataset import _content_hash
+from assets_defs.training import dappo_checkpoint_loads
 from maptca.data.dpa import read_dpa_meta
 from maptca.data.integrity import check_dpa
 from maptca.data.sessions import covered_pairs
@@ -24,11 +26,14 @@ from pipelines import run_main
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _check_passed(instance: DagsterInstance) -> bool:
-    key = AssetCheckKey(AssetKey("pa_dataset"), "pa_dataset_integrity")
-    (record,) = instance.event_log_storage.get_asset_check_execution_history(key, limit=1)
-    evaluation = record.event.dagster_event.event_specific_data
-    return bool(evaluation.passed)
+def _check_evaluation(instance: DagsterInstance, asset: str = "pa_dataset", check: str = "pa_dataset_integrity"):
+    (record,) = instance.event_log_storage.get_asset_check_execution_history(AssetCheckKey(AssetKey(asset), check),
+                                                                           limit=1)
+    return record.event.dagster_event.event_specific_data
+
+
+def _check_passed(instance: DagsterInstance, asset: str = "pa_dataset", check: str = "pa_dataset_integrity") -> bool:
+    return bool(_check_evaluation(instance, asset, check).passed)
 
 
 def _kill_during_dataset_write(env: dict, args: list[str], datasets: Path, timeout: float = 240) -> None:
@@ -121,3 +126,18 @@ def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
     assert plan_file.read_bytes() == before
     assert not list(plan_file.parent.parent.glob(".lh1.*")), "no half-written plan folder"
 
+
+    # a truncated policy checkpoint on disk: its check fails naming the file, and the evaluation will not use it
+    for asset, check in (("dappo_checkpoint", "dappo_checkpoint_loads"), ("tca_checkpoint", "tca_checkpoint_loads"),
+                         ("lh_teleop_dataset", "lh_teleop_dataset_sound")):
+        assert _check_passed(instance, asset, check), check
+    policy_file = out / "dappo_checkpoint" / "lh1" / "policy.pt"
+    policy_file.write_bytes(policy_file.read_bytes()[:1000])
+    storage = Storage(root=str(out), datasets_root=str(datasets))
+    materialize([*ALL_ASSETS, *ALL_CHECKS], instance=instance, partition_key="lh1", resources={"storage": storage},
+                selection=AssetSelection.checks(dappo_checkpoint_loads), raise_on_error=False)
+    evaluation = _check_evaluation(instance, "dappo_checkpoint", "dappo_checkpoint_loads")
+    assert not evaluation.passed and "truncated" in str(evaluation.metadata["problems"].value)
+    assert str(policy_file) in str(evaluation.metadata["problems"].value)
+    with pytest.raises(Exception, match="corrupted or truncated"):
+        run_main.run("smoke", ["lh1"], overrides=["pa_dataset.rounds=2", "eval_report.episodes=3"], **kw)
