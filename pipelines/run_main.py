@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import functools
 import hashlib
+import inspect
 import json
 import os
 import time
@@ -23,6 +24,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import pydantic
 from dagster import AssetKey, AssetRecordsFilter, AssetSelection, DagsterInstance, materialize
 
 from assets_defs import ALL_ASSETS, ALL_CHECKS, Storage
@@ -112,6 +114,34 @@ def _upstream_partition(pdef, partition: str | None) -> str | None:
     return partition if partition in pdef.get_partition_keys() else seen_task(partition)
 
 
+def config_class(assets_def):
+    """The Pythonic `Config` class of an asset's `config` parameter, or None."""
+    param = inspect.signature(assets_def.op.compute_fn.decorated_fn).parameters.get("config")
+    return None if param is None else param.annotation
+
+
+def validate_config(config: dict[str, Any]) -> None:
+    """Builds every asset's config section into its Config class, so that a bad value (a negative episode
+    count, an unknown backend, a misspelt field) is rejected before any work starts, naming asset, field
+    and value."""
+    for assets_def in ALL_ASSETS:
+        cls = config_class(assets_def)
+        for key in assets_def.keys:
+            section = config.get("ops", {}).get(key.to_python_identifier(), {}).get("config", {})
+            if cls is None:
+                continue
+            unknown = sorted(set(section) - set(cls.model_fields))
+            if unknown:
+                raise ValueError(f"{key.to_user_string()}: unknown config fields {unknown}; valid fields: "
+                                 f"{sorted(cls.model_fields)}")
+            try:
+                cls(**section)
+            except pydantic.ValidationError as e:
+                problems = "; ".join(f"{'.'.join(str(x) for x in err['loc'])} = {err.get('input')!r}: {err['msg']}"
+                                     for err in e.errors())
+                raise ValueError(f"{key.to_user_string()} config rejected: {problems}") from None
+
+
 def _latest(instance: DagsterInstance, key: AssetKey, partition: str | None):
     flt = AssetRecordsFilter(asset_key=key, asset_partitions=[partition] if partition else None)
     records = instance.fetch_materializations(flt, limit=1).records
@@ -155,6 +185,7 @@ def run(preset: str, partitions: Sequence[str] | None = None, output_root: str =
     events still land in the instance and the UI).
     """
     config = apply_overrides(run_config(preset), overrides)
+    validate_config(config)
     config.setdefault("loggers", {"console": {"config": {"log_level": log_level}}})
     partitions = list(partitions or variant_partitions.get_partition_keys())
     bad = [p for p in partitions if p not in variant_partitions.get_partition_keys()]

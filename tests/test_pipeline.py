@@ -85,6 +85,18 @@ def test_run_main_rejects_bad_input(tmp_path, monkeypatch):
         run_main.run("smoke", ["lh1"], output_root=str(tmp_path / "out"), overrides=["nothing.rounds=2"])
     with pytest.raises(ValueError, match="asset.field=value"):
         run_main.run("smoke", ["lh1"], output_root=str(tmp_path / "out"), overrides=["rounds=2"])
+    # bad values of known fields, nested sections included, and unknown fields: rejected before any work starts,
+    # naming the asset, the field and the value
+    for override, message in (("eval_report.episodes=-1", r"eval_report config rejected: episodes = -1"),
+                              ("lh_plan.backend=gpt9", r"lh_plan config rejected: backend = 'gpt9'"),
+                              ("tca_checkpoint.bc.epochs=0", r"tca_checkpoint config rejected: bc.epochs = 0"),
+                              ("dappo_checkpoint.device=cuda:7", r"device = 'cuda:7'"),
+                              ("lh_demo.demoz=3", r"lh_demo: unknown config fields \['demoz'\]")):
+        with pytest.raises(ValueError, match=message):
+            run_main.run("smoke", ["lh1"], output_root=str(tmp_path / "out"), overrides=[override])
+    with pytest.raises(ValueError, match="unknown assets \\['evaluation'\\]"):
+        run_main.run("smoke", ["lh1"], output_root=str(tmp_path / "out"), only=["evaluation"])
+    assert not (tmp_path / "out").exists() and not (tmp_path / "home").exists()
 
 
 def test_stages_follow_dependencies():
