@@ -6,6 +6,7 @@ from dagster import AssetSelection, Definitions, define_asset_job
 
 from assets_defs import ALL_ASSETS, ALL_CHECKS, JOBS, SCHEDULES, Storage
 from assets_defs.partitions import task_partitions
+from pipelines.executors import executor_from_env
 
 # A Dagster job has one partitions definition, so the graph is two jobs: the baselines' assets are partitioned
 # by seen LH task (lh1..lh4), everything else by scene variant (or not at all). `make run` runs both.
@@ -22,4 +23,5 @@ baselines_job = define_asset_job(
 )
 
 defs = Definitions(assets=ALL_ASSETS, asset_checks=ALL_CHECKS, resources={"storage": Storage()},
-                   jobs=[main_job, baselines_job, *JOBS], schedules=SCHEDULES)
+                   jobs=[main_job, baselines_job, *JOBS], schedules=SCHEDULES,
+                   executor=executor_from_env())   # a deployment setting: MAPTCA_EXECUTOR (pipelines/executors.py)

@@ -10,5 +10,8 @@ PIP="$VENV/bin/pip"
 "$PIP" install -q torch==2.13.0
 "$PIP" install -q -r requirements.txt
 "$PIP" install -q --no-deps lerobot==0.4.4
+# Dagster's Kubernetes and Celery executors (MAPTCA_EXECUTOR, pipelines/executors.py): their newest release pins
+# dagster 1.13.27 exactly; against 1.13.28 they load and validate (tests/test_executors.py), hence --no-deps
+"$PIP" install -q --no-deps dagster-k8s==0.29.27 dagster-celery==0.29.27
 "$PIP" install -q --no-deps -e .
 echo "installed into $VENV"
