@@ -84,6 +84,7 @@ def eval_report(context: AssetExecutionContext, config: EvalReportConfig, storag
     PA per arm by the env's predicates, Table II's columns with 95 % Wilson intervals, rerun recordings."""
     from maptca.eval.compare import evaluate_method
     from maptca.eval.report import METHODS, PAPER_TABLE, table_ii, table_markdown
+    from maptca.train.checkpoint import load_policy
     from maptca.train.stages import eval_seeds
     from maptca.viz.plots import plot_success_bars
     from maptca.viz.rerun_eval import write_eval_recording
@@ -95,6 +96,8 @@ def eval_report(context: AssetExecutionContext, config: EvalReportConfig, storag
     missing = [str(c.policy_file) for c in checkpoints if not c.policy_file.exists()]
     if missing:
         raise FileNotFoundError(f"eval_report {partition}: checkpoints missing (materialize them first): {missing}")
+    for c in checkpoints:   # a corrupted or truncated file fails here, naming it, before any episode runs
+        load_policy(c.policy_file)
     tracker = storage.tracker(partition)
     workers = config.num_workers if config.num_workers >= 0 else min(os.cpu_count() or 1, config.num_envs)
     reports, recordings = {}, {}

@@ -36,30 +36,35 @@ def _check_passed(instance: DagsterInstance, asset: str = "pa_dataset", check: s
     return bool(_check_evaluation(instance, asset, check).passed)
 
 
-def _kill_during_dataset_write(env: dict, args: list[str], datasets: Path, timeout: float = 240) -> None:
-    """Starts run_main in a subprocess and SIGKILLs it (and its pool) once lerobot has written episodes into
-    the dataset's temp folder."""
+def _kill_when(env: dict, args: list[str], started, what: str, timeout: float = 240) -> None:
+    """Starts run_main in a subprocess and SIGKILLs it (and its pools) as soon as `started()` is true."""
     proc = subprocess.Popen([sys.executable, "-m", "pipelines.run_main", *args], cwd=REPO, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
-            assert proc.poll() is None, "run_main finished before it could be interrupted"
-            tmp = list((datasets / "maptca").glob(".dpa.tmp-*/ds/data/**/*.parquet"))
-            if tmp:
+            assert proc.poll() is None, f"run_main finished before it could be interrupted during {what}"
+            if started():
                 break
-            time.sleep(0.2)
+            time.sleep(0.1)
         else:
-            raise AssertionError("the dataset write never started")
+            raise AssertionError(f"{what} never started")
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
+
+
+def _kill_during_dataset_write(env: dict, args: list[str], datasets: Path) -> None:
+    """Kills run_main once lerobot has written episodes into the dataset's temp folder."""
+    _kill_when(env, args, lambda: bool(list((datasets / "maptca").glob(".dpa.tmp-*/ds/data/**/*.parquet"))),
+               "the dataset write")
 
 
 def _sorted(done: dict[str, list[str]]) -> dict[str, list[str]]:
     return {k: sorted(v) for k, v in done.items()}
 
 
+@pytest.mark.timeout(1500)   # the whole smoke graph several times over, and four killed runs
 def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
     home, out, datasets = tmp_path / "home", tmp_path / "out", tmp_path / "datasets"
     monkeypatch.setenv("DAGSTER_HOME", str(home))
@@ -127,6 +132,40 @@ def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
     assert not list(plan_file.parent.parent.glob(".lh1.*")), "no half-written plan folder"
 
 
+    # a new request (the planner's prompt): the planner outputs and everything downstream are recomputed, not the
+    # DPA, D_RAG, the scene or the baselines
+    base = ["pa_dataset.rounds=2", "lh_plan.request=Put both fruits into the bowl."]
+    assert _sorted(run_main.run("smoke", ["lh1"], overrides=base, **kw)) == {
+        "lh1": ["bc_checkpoint", "dappo_checkpoint", "eval_report", "lh_demo", "lh_plan", "r_llm"], "-": ["table_ii"]}
+    cli = ["--preset", "smoke", "--partitions", "lh1", "--output-root", str(out), "--datasets-root", str(datasets)]
+    sets = [x for o in base for x in ("--set", o)]
+
+    # killed during training: the last checkpoint folder is untouched, and the next run resumes the training
+    state, policy = out / "work" / "bc_checkpoint" / "lh1" / "training_state.pt", out / "bc_checkpoint" / "lh1" / "policy.pt"
+    before, t_kill = policy.read_bytes(), time.time()
+    _kill_when(env, cli + sets + ["--set", "bc_checkpoint.epochs=400"],
+               lambda: state.exists() and state.stat().st_mtime > t_kill, "BC training")
+    assert policy.read_bytes() == before
+    killed_run = (state.parent / "mlflow_run_id").read_text().split()[1]
+    resumed = _sorted(run_main.run("smoke", ["lh1"], overrides=base + ["bc_checkpoint.epochs=400"], **kw))
+    assert resumed == {"lh1": ["bc_checkpoint", "dappo_checkpoint", "eval_report"], "-": ["table_ii"]}
+    metrics = json.loads((policy.parent / "metrics.json").read_text())
+    assert metrics["resumed_from_epoch"] >= 1 and len(metrics["history"]) == 400
+    assert metrics["mlflow_run_id"] == killed_run   # the same MLflow run, continued
+    base.append("bc_checkpoint.epochs=400")
+    sets += ["--set", "bc_checkpoint.epochs=400"]
+
+    # killed during evaluation: the last report is untouched; the next run redoes only the evaluation
+    report = out / "eval_report" / "lh1" / "report.json"
+    before = report.read_bytes()
+    _kill_when(env, cli + sets + ["--set", "eval_report.episodes=3"],
+               lambda: bool(list(report.parent.parent.glob(".lh1.tmp-*"))), "the evaluation")
+    assert report.read_bytes() == before
+    assert _sorted(run_main.run("smoke", ["lh1"], overrides=base + ["eval_report.episodes=3"], **kw)) == {
+        "lh1": ["eval_report"], "-": ["table_ii"]}
+    assert json.loads(report.read_text())["methods"]["MAP-TCA"]["episodes"] == 3
+    assert not list(report.parent.parent.glob(".lh1.*")), "the killed evaluation's temp folder was cleared"
+
     # a truncated policy checkpoint on disk: its check fails naming the file, and the evaluation will not use it
     for asset, check in (("dappo_checkpoint", "dappo_checkpoint_loads"), ("tca_checkpoint", "tca_checkpoint_loads"),
                          ("lh_teleop_dataset", "lh_teleop_dataset_sound")):
@@ -140,4 +179,4 @@ def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
     assert not evaluation.passed and "truncated" in str(evaluation.metadata["problems"].value)
     assert str(policy_file) in str(evaluation.metadata["problems"].value)
     with pytest.raises(Exception, match="corrupted or truncated"):
-        run_main.run("smoke", ["lh1"], overrides=["pa_dataset.rounds=2", "eval_report.episodes=3"], **kw)
+        run_main.run("smoke", ["lh1"], overrides=base + ["eval_report.episodes=1"], **kw)

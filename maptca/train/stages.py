@@ -101,7 +101,8 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
         ev = evaluate_policy(policy, data.env_spec(S), eval_seeds(eval_episodes, eval_seed0), num_envs=num_envs)
         summary = {"method": "bc", "partition": data.partition, "final": result.final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "train_samples": len(train),
-                   "val_samples": len(val), "params": params, "mlflow_run_id": run.run_id}
+                   "val_samples": len(val), "params": params, "mlflow_run_id": run.run_id,
+                   "resumed_from_epoch": result.resumed_from_epoch}
         run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success()},
             len(result.history))
         with atomic_dir(out_dir) as tmp:
@@ -142,7 +143,8 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
         final = result.history[-1] if result.history else {}
         summary = {"method": "dappo", "partition": data.partition, "final": final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "global_step": result.global_step,
-                   "params": params, "mlflow_run_id": run.run_id}
+                   "params": params, "mlflow_run_id": run.run_id,
+                   "resumed_from_iteration": result.resumed_from_iteration}
         run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success()},
             result.global_step)
         with atomic_dir(out_dir) as tmp:
