@@ -83,7 +83,7 @@ def eval_report(context: AssetExecutionContext, config: EvalReportConfig, storag
     """DA-MAT, TCA and MAP-TCA on one scene variant: the same seeds and randomisation for all; success of every
     PA per arm by the env's predicates, Table II's columns with 95 % Wilson intervals, rerun recordings."""
     from maptca.eval.compare import evaluate_method
-    from maptca.eval.report import METHODS, PAPER_TABLE, table_ii, table_markdown
+    from maptca.eval.report import METHODS, PAPER_N, PAPER_TABLE, table_ii, table_markdown
     from maptca.train.checkpoint import load_policy
     from maptca.train.stages import eval_seeds
     from maptca.viz.plots import plot_success_bars
@@ -124,14 +124,14 @@ def eval_report(context: AssetExecutionContext, config: EvalReportConfig, storag
             reports[ck.method] = report
         table = table_ii({partition: reports})
         cells = table["partitions"][partition]["cells"]
-        paper = {m: [None if x is None else x / 25 for x in v] for m, v in PAPER_TABLE.get(partition, {}).items()}
+        paper = {m: [None if x is None else x / PAPER_N for x in v] for m, v in PAPER_TABLE.get(partition, {}).items()}
         plot_success_bars(table["partitions"][partition]["columns"], cells, tmp / "bars.png", f"Table II, {partition}",
                           paper)
         summary = {"partition": partition, "task": task, "objects": list(objects), "seeds": seeds,
                    "methods": reports, "recordings": recordings}
-        (tmp / REPORT_FILE).write_text(json.dumps(summary, indent=1))
-        (tmp / "report.md").write_text(table_markdown(table))
         md = table_markdown(table)
+        (tmp / REPORT_FILE).write_text(json.dumps(summary, indent=1))
+        (tmp / "report.md").write_text(md)
     out = storage.path("eval_report", partition)
     return MaterializeResult(metadata={
         "path": MetadataValue.path(str(out)),
@@ -148,24 +148,24 @@ def eval_report(context: AssetExecutionContext, config: EvalReportConfig, storag
 def table_ii(context: AssetExecutionContext, storage: Storage) -> MaterializeResult:
     """The paper's Table II from every variant's eval_report: per task the PAs the paper reports, X/N per method,
     the averages over LH#1-4 and over the unseen objects next to the paper's; markdown, JSON, bar charts, MLflow."""
-    from maptca.eval.report import table_ii as assemble, table_markdown
+    from maptca.eval.report import PAPER_N, PAPER_TABLE, table_markdown
+    from maptca.eval.report import table_ii as assemble
     from maptca.viz.plots import plot_success_bars
-    from maptca.eval.report import PAPER_TABLE, PAPER_N
 
-    reports, runs = {}, {}
+    reports, first_seeds = {}, {}
     for partition in variant_partitions.get_partition_keys():
         f = storage.path("eval_report", partition, REPORT_FILE)
         if f.exists():
             data = json.loads(f.read_text())
             reports[partition] = data["methods"]
-            runs[partition] = data["seeds"][0]
+            first_seeds[partition] = data["seeds"][0]
     if not reports:
         raise FileNotFoundError("table_ii: no eval_report on disk yet (materialize eval_report first)")
     table = assemble(reports)
     md = table_markdown(table)
     with storage.atomic_dir("table_ii") as tmp:
         (tmp / TABLE_MD).write_text(md)
-        (tmp / TABLE_JSON).write_text(json.dumps({**table, "first_seeds": runs}, indent=1))
+        (tmp / TABLE_JSON).write_text(json.dumps({**table, "first_seeds": first_seeds}, indent=1))
         for p, t in table["partitions"].items():
             paper = {m: [None if x is None else x / PAPER_N for x in v] for m, v in PAPER_TABLE[p].items()}
             plot_success_bars(t["columns"], t["cells"], tmp / f"bars_{p}.png", f"Table II, {p}", paper)
