@@ -1,6 +1,6 @@
 """Evaluation: ``eval_report`` (per scene variant, the three methods on one shared seed set, each an MLflow
 run) and ``table_ii`` (the paper's Table II assembled from every variant's report), plus the daily
-re-evaluation schedule that reruns only these two on a fresh seed set."""
+re-evaluation schedule that reruns ``eval_report`` on a fresh seed set (``table_ii`` follows it)."""
 
 # No `from __future__ import annotations` here: Dagster checks the `context` annotation at definition time.
 import base64
