@@ -14,9 +14,9 @@ import pytest
 from mlflow.tracking import MlflowClient
 from dagster import AssetCheckKey, AssetKey, AssetSelection, DagsterInstance, materialize
 
-from assets_defs import ALL_ASSETS, ALL_CHECKS, Storage
+from assets_defs import Storage
 from assets_defs.pa_dataset import _content_hash
-from assets_defs.training import dappo_checkpoint_loads
+from assets_defs.training import dappo_checkpoint, dappo_checkpoint_loads
 from maptca.data.dpa import read_dpa_meta
 from maptca.data.integrity import check_dpa
 from maptca.data.sessions import covered_pairs
@@ -173,7 +173,8 @@ def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
     policy_file = out / "dappo_checkpoint" / "lh1" / "policy.pt"
     policy_file.write_bytes(policy_file.read_bytes()[:1000])
     storage = Storage(root=str(out), datasets_root=str(datasets))
-    materialize([*ALL_ASSETS, *ALL_CHECKS], instance=instance, partition_key="lh1", resources={"storage": storage},
+    # the check alone, as from the UI's "execute checks": it looks at every materialized partition (lh1 here)
+    materialize([dappo_checkpoint, dappo_checkpoint_loads], instance=instance, resources={"storage": storage},
                 selection=AssetSelection.checks(dappo_checkpoint_loads), raise_on_error=False)
     evaluation = _check_evaluation(instance, "dappo_checkpoint", "dappo_checkpoint_loads")
     assert not evaluation.passed and "truncated" in str(evaluation.metadata["problems"].value)

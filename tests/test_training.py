@@ -203,13 +203,13 @@ def test_bc_stage_mlflow_run_has_metrics_tags_and_checkpoint(lh1, tmp_path):
     from dagster import AssetKey
     from mlflow.tracking import MlflowClient
 
-    from assets_defs.training import BC_CODE_VERSION, _tags
+    from assets_defs.training import BC_CODE_VERSION, training_tags
     from maptca.tracking import Tracker
     from maptca.train.stages import METRICS_FILE, POLICY_FILE, run_bc_stage
 
     context = SimpleNamespace(run=SimpleNamespace(run_id="dagster-run-1"), asset_key=AssetKey("bc_checkpoint"),
                               partition_key="lh1")
-    tags = _tags(context, "MAP-TCA/bc", BC_CODE_VERSION)
+    tags = training_tags(context, "MAP-TCA/bc", BC_CODE_VERSION)
     tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
     cfg = BCConfig(epochs=3, batch_size=128, threads=1)
     out, work = tmp_path / "bc_checkpoint" / "lh1", tmp_path / "work"
