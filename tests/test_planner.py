@@ -262,7 +262,12 @@ def test_validation_catches_a_push_before_the_release(rag):
     req = build_request(TASKS["lh2"].request, env.scene_descriptor(), index, embedder)
     reply = Composer().plan(req)
     push = next(s for s in reply.steps if s.pa == "push")
-    push.after = []
+    # the composer has the arm that released last push the drawer; the other arm, not waiting for that release,
+    # would push it shut on the right arm's object
+    assert push.arm == "right" and push.after[-1] == "right/release/obj_b"
+    push.arm, push.id, push.after = "left", "left/push/drawer", []
+    for r in reply.rewards:
+        r.step = "left/push/drawer" if r.step == "right/push/drawer" else r.step
     errors = validate_reply(reply, req.env_d, None, 60.0)
     env.close()
     assert any("pushes the drawer before" in e for e in errors), errors
