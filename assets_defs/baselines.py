@@ -27,6 +27,11 @@ def teleop_root(storage: Storage, task: str):
     return storage.dataset_path(f"maptca/lh_teleop_{task}")
 
 
+def final_policy(storage: Storage, asset_name: str, task: str):
+    """A baseline's finished policy file (after DA-PPO): what its check loads and the evaluation runs."""
+    return storage.path(asset_name, task, "dappo", "policy.pt")
+
+
 @asset(partitions_def=task_partitions, code_version=TELEOP_CODE_VERSION, group_name="baselines", kinds={"lerobot"})
 def lh_teleop_dataset(context: AssetExecutionContext, config: LHDemoConfig, storage: Storage) -> MaterializeResult:
     """LH human demonstrations: whole LH tasks performed through the teleoperation module on the seen objects,
@@ -34,12 +39,13 @@ def lh_teleop_dataset(context: AssetExecutionContext, config: LHDemoConfig, stor
     from maptca.baselines.handwritten import hand_written_reply
     from maptca.baselines.teleop import record_teleop_demo
     from maptca.planner.lh_demo_io import write_lh_demos
+    from maptca.planner.planner import scene_bodies
 
     task = context.partition_key
     demos = collect_demos_until(lambda seed: record_teleop_demo(task, seed), config, context.log)
     wins = sum(d.success for d in demos)
     root = teleop_root(storage, task)
-    bodies = _bodies(task)
+    bodies = scene_bodies(task, TASKS[task].default_objects)
     write_lh_demos(demos, root, f"maptca/lh_teleop_{task}", fps=25, request=TASKS[task].request, bodies=bodies,
                    meta={"task": task, "objects": list(TASKS[task].default_objects), "success_rate": wins / len(demos),
                          "tries": len(demos), "reward": "hand-written", "plan": "reference",
@@ -50,16 +56,6 @@ def lh_teleop_dataset(context: AssetExecutionContext, config: LHDemoConfig, stor
         "recording_success": round(wins / len(demos), 3), "frames": int(sum(len(d.reward) for d in kept)),
         "mean_length": round(float(sum(len(d.reward) for d in kept) / len(kept)), 1),
     })
-
-
-def _bodies(task: str) -> list[str]:
-    from maptca.planner.planner import planning_scene
-
-    env = planning_scene(task, TASKS[task].default_objects)
-    try:
-        return list(env.h.task_bodies)
-    finally:
-        env.close()
 
 
 class BaselineCheckpointConfig(Config):
@@ -80,7 +76,7 @@ def _train_baseline(context: AssetExecutionContext, config: BaselineCheckpointCo
     data = TaskData(task, task, tuple(TASKS[task].default_objects), hand_written_reply(task), root,
                     demo_horizon(root, config.bc.horizon_factor))
     bc, sizes = bc_settings(config.bc, use_context=use_context)
-    bc_out, out = storage.path(asset_name, task, "bc"), storage.path(asset_name, task, "dappo")
+    bc_out, out = storage.path(asset_name, task, "bc"), final_policy(storage, asset_name, task).parent
     tracker = storage.tracker(task)
     bc_summary = run_bc_stage(data, sizes, bc, config.bc.val_fraction, bc_out, storage.path("work", asset_name, task, "bc"),
                               tracker, training_tags(context, f"{method}/bc", BASELINE_CODE_VERSION),
@@ -118,10 +114,9 @@ def damat_checkpoint(context: AssetExecutionContext, config: BaselineCheckpointC
     return _train_baseline(context, config, storage, "damat_checkpoint", "DA-MAT", use_context=False)
 
 
-tca_checkpoint_loads = policy_file_check(tca_checkpoint, lambda s, t: s.path("tca_checkpoint", t, "dappo", "policy.pt"),
+tca_checkpoint_loads = policy_file_check(tca_checkpoint, lambda s, t: final_policy(s, "tca_checkpoint", t),
                                          "tca_checkpoint_loads")
-damat_checkpoint_loads = policy_file_check(damat_checkpoint,
-                                           lambda s, t: s.path("damat_checkpoint", t, "dappo", "policy.pt"),
+damat_checkpoint_loads = policy_file_check(damat_checkpoint, lambda s, t: final_policy(s, "damat_checkpoint", t),
                                            "damat_checkpoint_loads")
 lh_teleop_dataset_sound = lh_dataset_check(lh_teleop_dataset, teleop_root, "lh_teleop_dataset_sound",
                                            "teleop demo")

@@ -8,6 +8,7 @@ import datetime as dt
 import json
 import os
 import re
+import shutil
 from pathlib import Path
 
 from dagster import (AssetDep, AssetExecutionContext, AssetSelection, AutomationCondition, Config, DefaultScheduleStatus,
@@ -15,7 +16,7 @@ from dagster import (AssetDep, AssetExecutionContext, AssetSelection, Automation
                      schedule)
 from pydantic import Field, field_validator
 
-from assets_defs.baselines import damat_checkpoint, tca_checkpoint
+from assets_defs.baselines import damat_checkpoint, final_policy, tca_checkpoint
 from assets_defs.code_version import code_version_of
 from assets_defs.partitions import seen_task, task_to_variants, variant_partitions
 from assets_defs.planner import _load_reply, lh_plan
@@ -57,9 +58,9 @@ def _checkpoints(storage: Storage, partition: str):
     teleop = (f"BC + DA-PPO on the LH teleop demos of {task} (seen objects) with the hand-written reward; "
               "not retrained for this variant (no planner)")
     return [
-        MethodCheckpoint("DA-MAT", storage.path("damat_checkpoint", task, "dappo", POLICY_FILE),
+        MethodCheckpoint("DA-MAT", final_policy(storage, "damat_checkpoint", task),
                          hand_written_reply(task), teleop + "; observations only"),
-        MethodCheckpoint("TCA", storage.path("tca_checkpoint", task, "dappo", POLICY_FILE),
+        MethodCheckpoint("TCA", final_policy(storage, "tca_checkpoint", task),
                          hand_written_reply(task), teleop + "; the reference plan as context"),
         MethodCheckpoint("MAP-TCA", storage.path("dappo_checkpoint", partition, POLICY_FILE),
                          _load_reply(str(storage.path("planner", partition))),
@@ -82,9 +83,8 @@ def _png_md(path: Path) -> str:
 def eval_report(context: AssetExecutionContext, config: EvalReportConfig, storage: Storage) -> MaterializeResult:
     """DA-MAT, TCA and MAP-TCA on one scene variant: the same seeds and randomisation for all; success of every
     PA per arm by the env's predicates, Table II's columns with 95 % Wilson intervals, rerun recordings."""
-    from maptca.eval.compare import evaluate_method
+    from maptca.eval.compare import evaluate_method, load_checkpoints
     from maptca.eval.report import METHODS, PAPER_N, PAPER_TABLE, table_ii, table_markdown
-    from maptca.train.checkpoint import load_policy
     from maptca.train.stages import eval_seeds
     from maptca.viz.plots import plot_success_bars
     from maptca.viz.rerun_eval import write_eval_recording
@@ -96,16 +96,15 @@ def eval_report(context: AssetExecutionContext, config: EvalReportConfig, storag
     missing = [str(c.policy_file) for c in checkpoints if not c.policy_file.exists()]
     if missing:
         raise FileNotFoundError(f"eval_report {partition}: checkpoints missing (materialize them first): {missing}")
-    for c in checkpoints:   # a corrupted or truncated file fails here, naming it, before any episode runs
-        load_policy(c.policy_file)
+    loaded = load_checkpoints(checkpoints, config.device)   # a bad file fails here, before any episode
     tracker = storage.tracker(partition)
     workers = config.num_workers if config.num_workers >= 0 else min(os.cpu_count() or 1, config.num_envs)
     reports, recordings = {}, {}
     with storage.atomic_dir("eval_report", partition) as tmp:
-        for ck in checkpoints:
+        for ck, (policy, meta) in zip(checkpoints, loaded):
             context.log.info(f"evaluating {ck.method} on {partition}: {len(seeds)} episodes")
-            report, _, traces = evaluate_method(ck, partition, task, objects, seeds, config.num_envs,
-                                                workers, config.device, config.record_episodes)
+            report, _, traces = evaluate_method(ck, policy, meta, partition, task, objects, seeds, config.num_envs,
+                                                workers, config.record_episodes)
             if traces:
                 rec = write_eval_recording([(f"{ck.method} {partition}", t) for t in traces],
                                            tmp / "recordings" / f"{_metric(ck.method)}.rrd")
@@ -148,9 +147,7 @@ def eval_report(context: AssetExecutionContext, config: EvalReportConfig, storag
 def table_ii(context: AssetExecutionContext, storage: Storage) -> MaterializeResult:
     """The paper's Table II from every variant's eval_report: per task the PAs the paper reports, X/N per method,
     the averages over LH#1-4 and over the unseen objects next to the paper's; markdown, JSON, bar charts, MLflow."""
-    from maptca.eval.report import PAPER_N, PAPER_TABLE, table_markdown
-    from maptca.eval.report import table_ii as assemble
-    from maptca.viz.plots import plot_success_bars
+    from maptca.eval.report import table_ii as assemble, table_markdown
 
     reports, first_seeds = {}, {}
     for partition in variant_partitions.get_partition_keys():
@@ -166,9 +163,8 @@ def table_ii(context: AssetExecutionContext, storage: Storage) -> MaterializeRes
     with storage.atomic_dir("table_ii") as tmp:
         (tmp / TABLE_MD).write_text(md)
         (tmp / TABLE_JSON).write_text(json.dumps({**table, "first_seeds": first_seeds}, indent=1))
-        for p, t in table["partitions"].items():
-            paper = {m: [None if x is None else x / PAPER_N for x in v] for m, v in PAPER_TABLE[p].items()}
-            plot_success_bars(t["columns"], t["cells"], tmp / f"bars_{p}.png", f"Table II, {p}", paper)
+        for p in table["partitions"]:   # each report's own chart (the same cells): copied, not drawn again
+            shutil.copyfile(storage.path("eval_report", p, "bars.png"), tmp / f"bars_{p}.png")
     out = storage.path("table_ii")
     tracker = storage.tracker("table_ii")
     with tracker.run("table_ii", {"dagster_run_id": context.run.run_id, "asset": "table_ii", "kind": "evaluation",

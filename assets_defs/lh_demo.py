@@ -18,7 +18,7 @@ from maptca.data.dpa import load_lerobot
 from maptca.data.features import REWARD
 from maptca.planner.demo import DPASource, synthesize
 from maptca.planner.lh_demo_io import LH_META, write_lh_demos
-from maptca.planner.planner import planning_scene
+from maptca.planner.planner import scene_bodies
 from maptca.planner.sanity import reward_rises
 from maptca.sim.tasks import TASKS, variant
 
@@ -57,9 +57,7 @@ def lh_demo(context: AssetExecutionContext, config: LHDemoConfig, storage: Stora
     source = DPASource.load(latest_path(context, pa_dataset.key))
     demos = collect_demos_until(lambda seed: synthesize(task, objects, reply, source, seed=seed), config, context.log)
     wins = sum(d.success for d in demos)
-    env = planning_scene(task, objects)
-    bodies = list(env.h.task_bodies)
-    env.close()
+    bodies = scene_bodies(task, objects)
     root = storage.dataset_path(f"maptca/lh_demo_{partition}")
     rate = wins / len(demos)
     write_lh_demos(demos, root, f"maptca/lh_demo_{partition}", fps=25, request=TASKS[task].request, bodies=bodies,

@@ -14,7 +14,6 @@ medians are compared, because these machines are shared and noisy. The last line
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import tempfile
@@ -24,6 +23,7 @@ from pathlib import Path
 from maptca.data.collect import collect_demos, recording_jobs
 from maptca.data.dpa import write_dpa
 from maptca.torch_compat import ensure_torchvision_importable
+from benchmarks.report import finish
 
 TARGETS = {"recording_vs_sim": 0.7}
 
@@ -67,9 +67,7 @@ def main(argv: list[str] | None = None) -> dict:
            "simulated_frames_per_s": round(sim, 1), "frames_per_measurement": frames,
            "sessions_per_measurement": len(jobs), "episodes_per_measurement": summary.total_episodes,
            "workers": args.workers, "repeats": repeats, "targets": TARGETS}
-    out["targets_met"] = {k: bool(out[k] >= t) for k, t in TARGETS.items()}
-    print(json.dumps(out), flush=True)
-    return out
+    return finish(out, TARGETS)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 from benchmarks.sim_throughput import _busy_cpu_seconds
+from benchmarks.report import finish
 
 TARGETS = {"parallel_vs_serial": 1.7}
 
@@ -51,7 +52,7 @@ def _policy_and_spec(output_root: str):
         from maptca.baselines.handwritten import hand_written_reply
         from maptca.baselines.teleop import record_teleop_demo
         from maptca.planner.lh_demo_io import write_lh_demos
-        from maptca.planner.planner import planning_scene
+        from maptca.planner.planner import scene_bodies
         from maptca.rag.embedder import Embedder
         from maptca.train.build import build_policy, embed_plan
         from maptca.train.demos import load_lh_demo
@@ -59,11 +60,8 @@ def _policy_and_spec(output_root: str):
 
         reply = hand_written_reply(task)
         root = Path(tempfile.mkdtemp()) / "lh_teleop_lh1"
-        env = planning_scene(task, objects)
-        bodies = list(env.h.task_bodies)
-        env.close()
         write_lh_demos([record_teleop_demo(task, s) for s in (0, 1)], root, "bench/lh_teleop_lh1", 25, "bench",
-                       bodies, {"task": task})
+                       scene_bodies(task, objects), {"task": task})
         horizon = demo_horizon(root, 1.5)
         episodes = load_lh_demo(root, task, horizon, [s.arm for s in reply.steps])
         policy = build_policy(episodes, reply, embed_plan(reply, objects, Embedder()), SIZES)
@@ -110,9 +108,7 @@ def main(argv: list[str] | None = None) -> dict:
            "episodes": episodes, "rounds": rounds, "policy": source,
            "machine_busy_cores": None if b0 is None else round((b1 - b0) / (w1 - w0), 2),
            "seconds": round(time.perf_counter() - t_start, 1), "targets": TARGETS}
-    out["targets_met"] = {"parallel_vs_serial": out["parallel_vs_serial"] >= TARGETS["parallel_vs_serial"]}
-    print(json.dumps(out), flush=True)
-    return out
+    return finish(out, TARGETS)
 
 
 if __name__ == "__main__":

@@ -11,12 +11,12 @@ report no materialization, else the benchmark fails. The last line printed is on
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
 import time
 from pathlib import Path
+from benchmarks.report import finish
 
 TARGETS = {"noop_vs_smoke": 0.1}
 
@@ -45,9 +45,7 @@ def main(argv: list[str] | None = None) -> dict:
     out = {"smoke_run_s": round(smoke_s, 2), "noop_rerun_s": round(noop_s, 2), "noop_vs_smoke": round(noop_s / smoke_s, 4),
            "partitions": args.partitions, "materialized": {k: sorted(v) for k, v in first.items()},
            "workdir": str(tmp), "targets": TARGETS}
-    out["targets_met"] = {"noop_vs_smoke": out["noop_vs_smoke"] <= TARGETS["noop_vs_smoke"]}
-    print(json.dumps(out), flush=True)
-    return out
+    return finish(out, TARGETS, at_most=("noop_vs_smoke",))
 
 
 if __name__ == "__main__":

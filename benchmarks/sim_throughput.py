@@ -17,7 +17,6 @@ compare the ratios, not the absolute rates. The last line is one JSON object.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -29,6 +28,7 @@ import numpy as np
 from maptca.sim.env import BimanualEnv, EnvConfig
 from maptca.sim.tasks import TASKS
 from maptca.sim.vector import VectorEnv
+from benchmarks.report import finish
 
 TARGETS = {"single_vs_physics": 0.75, "vector_vs_single": 1.7}
 
@@ -162,9 +162,7 @@ def main(argv: list[str] | None = None) -> dict:
         "other_load_cores_during_vector": round(statistics.median(others), 3) if others else None,
         "targets": TARGETS,
     }
-    out["targets_met"] = {k: bool(out[k] >= t) for k, t in TARGETS.items()}
-    print(json.dumps(out), flush=True)
-    return out
+    return finish(out, TARGETS)
 
 
 if __name__ == "__main__":

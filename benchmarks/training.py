@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from benchmarks.report import finish
 from benchmarks.sim_throughput import _busy_cpu_seconds, _cpu_seconds
 
 TARGETS = {"ppo_vs_rollout": 0.5}
@@ -80,7 +81,7 @@ def _build(tmp: Path, embedder):
     from maptca.planner.backends import BackendConfig
     from maptca.planner.demo import DPASource, synthesize
     from maptca.planner.lh_demo_io import write_lh_demos
-    from maptca.planner.planner import plan_request, planning_scene
+    from maptca.planner.planner import plan_request, scene_bodies
     from maptca.rag.database import RagIndex, build_entries
     from maptca.sim.tasks import TASKS, variant
 
@@ -96,9 +97,7 @@ def _build(tmp: Path, embedder):
         demos.append(synthesize(task, objects, reply, source, seed=seed))
         if sum(d.success for d in demos) == 2:
             break
-    env = planning_scene(task, objects)
-    bodies = list(env.h.task_bodies)
-    env.close()
+    bodies = scene_bodies(task, objects)
     root = write_lh_demos(demos, tmp / "maptca" / f"lh_demo_{PARTITION}", f"maptca/lh_demo_{PARTITION}", fps=25,
                           request=TASKS[task].request, bodies=bodies,
                           meta={"task": task, "objects": list(objects), "tries": len(demos)})
@@ -254,9 +253,7 @@ def main(argv: list[str] | None = None) -> dict:
         "other_load_cores_during_bc": bc_other, "other_load_cores_during_ppo": ppo_other,
         "targets": TARGETS,
     }
-    out["targets_met"] = {k: bool(out[k] >= t) for k, t in TARGETS.items()}
-    print(json.dumps(out), flush=True)
-    return out
+    return finish(out, TARGETS)
 
 
 if __name__ == "__main__":

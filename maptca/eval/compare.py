@@ -40,12 +40,17 @@ def pick_recorded(seeds: Sequence[int], done: np.ndarray, count: int) -> list[in
     return picked[:count]
 
 
-def evaluate_method(ckpt: MethodCheckpoint, partition: str, task: str, objects: tuple[str, ...],
-                    seeds: Sequence[int], num_envs: int, num_workers: int | None, device: str = "cpu",
-                    record: int = 0, progress: bool = True) -> tuple[dict, EvalResult, list[EpisodeTrace]]:
-    """Evaluates the checkpoint on `seeds`; returns its report (`method_report` plus what it was run with),
-    the raw result, and traces of `record` of the episodes (failures first)."""
-    policy, meta = load_policy(ckpt.policy_file, device)
+def load_checkpoints(checkpoints: Sequence[MethodCheckpoint], device: str = "cpu") -> list[tuple]:
+    """Every method's (policy, meta), all loaded before any episode runs: a corrupted or truncated file fails
+    here (`CheckpointError`, naming it)."""
+    return [load_policy(c.policy_file, device) for c in checkpoints]
+
+
+def evaluate_method(ckpt: MethodCheckpoint, policy, meta: dict, partition: str, task: str, objects: tuple[str, ...],
+                    seeds: Sequence[int], num_envs: int, num_workers: int | None, record: int = 0,
+                    progress: bool = True) -> tuple[dict, EvalResult, list[EpisodeTrace]]:
+    """Evaluates the checkpoint's loaded `policy` on `seeds`; returns its report (`method_report` plus what it
+    was run with), the raw result, and traces of `record` of the episodes (failures first)."""
     spec = PolicyEnvSpec(task, tuple(objects), ckpt.reply.model_dump_json(), int(meta["horizon"]),
                          policy.config.max_plan_steps)
     result = evaluate_policy(policy, spec, seeds, num_envs=num_envs, num_workers=num_workers, progress=progress)

@@ -56,6 +56,15 @@ def evaluate_policy(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int]
         return _run(policy, spec, seeds, num_envs, num_workers, deterministic, progress, device, gen)
 
 
+def _act(policy: TCAPolicy, va: np.ndarray, progress: np.ndarray, r_now: np.ndarray, deterministic: bool,
+         gen: torch.Generator, device) -> np.ndarray:
+    """(N, A) env actions for N envs' windows: the Gaussian's mean, or a sample of it."""
+    mean, _ = policy(torch.tensor(va, device=device), torch.tensor(progress, device=device),
+                     torch.tensor(r_now, device=device))
+    action = mean if deterministic else mean + policy.log_std.exp() * torch.randn(mean.shape, generator=gen).to(device)
+    return policy.env_action(action).cpu().numpy().astype(np.float64)
+
+
 def _run(policy, spec, seeds, num_envs, num_workers, deterministic, progress, device, gen) -> EvalResult:
     n = min(num_envs, len(seeds))
     num_workers = None if num_workers is None else min(num_workers, n)
@@ -68,16 +77,13 @@ def _run(policy, spec, seeds, num_envs, num_workers, deterministic, progress, de
             obs, infos = venv.reset(seed=padded)
             keys = keys or list(infos[0]["pa_done"])
             win = WindowBuffer(obs["va"], policy.config.window)
-            std = policy.log_std.exp()
             finished = np.zeros(n, bool)
             ret, length = np.zeros(n), np.zeros(n, int)
             final: dict[int, dict] = {}
             va = win.buf
             while not finished[:len(batch)].all():
-                mean, _ = policy(torch.tensor(va, device=device), torch.tensor(obs["progress"], device=device),
-                                 torch.tensor(obs["r_now"][:, 0], device=device))
-                action = mean if deterministic else mean + std * torch.randn(mean.shape, generator=gen).to(device)
-                obs, reward, term, trunc, infos = venv.step(policy.env_action(action).cpu().numpy().astype(np.float64))
+                action = _act(policy, va, obs["progress"], obs["r_now"][:, 0], deterministic, gen, device)
+                obs, reward, term, trunc, infos = venv.step(action)
                 ended = term | trunc
                 live = ~finished
                 ret[live] += reward[live]
@@ -107,10 +113,6 @@ class EpisodeTrace:
     done: np.ndarray            # (T, S) bool: which plan steps had succeeded by then
     reward: np.ndarray          # (T,)
 
-    @property
-    def success(self) -> bool:
-        return bool(self.done[-1].all())
-
 
 @torch.inference_mode()
 def trace_episode(policy: TCAPolicy, spec: PolicyEnvSpec, seed: int, deterministic: bool = True) -> EpisodeTrace:
@@ -126,10 +128,8 @@ def trace_episode(policy: TCAPolicy, spec: PolicyEnvSpec, seed: int, determinist
         va, frames = win.buf, []
         gen = torch.Generator().manual_seed(0)
         while True:
-            mean, _ = policy(torch.tensor(va, device=device), torch.tensor(obs["progress"][None], device=device),
-                             torch.tensor(obs["r_now"], device=device))
-            action = mean if deterministic else mean + policy.log_std.exp() * torch.randn(mean.shape, generator=gen)
-            obs, reward, term, trunc, info = env.step(policy.env_action(action)[0].cpu().numpy().astype(np.float64))
+            action = _act(policy, va, obs["progress"][None], obs["r_now"], deterministic, gen, device)[0]
+            obs, reward, term, trunc, info = env.step(action)
             d = inner.data
             frames.append((d.qpos[inner.h.robot.qpos].copy(),
                            np.stack([d.xpos[inner.h.body_id[b]] for b in inner.h.task_bodies]),

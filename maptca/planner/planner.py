@@ -61,6 +61,15 @@ def planning_scene(task: str, objects: tuple[str, ...] = ()) -> BimanualEnv:
     return env
 
 
+def scene_bodies(task: str, objects: tuple[str, ...] = ()) -> list[str]:
+    """The task bodies of a scene variant, in observation order (the LH datasets' environment-state layout)."""
+    env = planning_scene(task, objects)
+    try:
+        return list(env.h.task_bodies)
+    finally:
+        env.close()
+
+
 def plan_request(request: str, task: str, objects: tuple[str, ...], index: RagIndex, embedder: Embedder,
                  backend: BackendConfig, max_attempts: int = 3, use_context: bool = True, k: int = 3) -> PlanResult:
     """Plans `request` on the nominal scene of `task` with `objects` (the console command and the assets)."""

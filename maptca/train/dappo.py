@@ -197,7 +197,10 @@ def update(policy: TCAPolicy, opt: torch.optim.Optimizer, ro: Rollout, demos: Sa
             pg_loss, kl, clipfrac = clipped_policy_loss(logp, b_logp[mb], a, config.clip)
             v_loss = encoder_value_loss(b_r[mb][:, None], v[:, None], b_nv[mb][:, None], config.gamma)
             d = demos.take(torch.randint(len(demos), (config.demo_batch,), generator=generator))
-            d_loss = demo_loss(policy(d.va, d.progress, d.r_now)[0], policy.normalize_action(d.action), lam)
+            # the warm-up applies L_E alone: no forward pass for a demo loss it would drop (the draw above stays,
+            # so the random stream is the same either way)
+            d_loss = (torch.zeros(()) if critic_only else
+                      demo_loss(policy(d.va, d.progress, d.r_now)[0], policy.normalize_action(d.action), lam))
             entropy = dist.entropy().sum(-1).mean()
             loss = config.vf_coef * v_loss
             if not critic_only:

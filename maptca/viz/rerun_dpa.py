@@ -6,7 +6,6 @@ Open it with ``rerun path/to/demos.rrd``. Episodes play one after another on the
 
 from __future__ import annotations
 
-import os
 from collections import defaultdict
 from pathlib import Path
 
@@ -16,7 +15,7 @@ import rerun as rr
 from maptca.data.dpa import load_dpa, read_dpa_meta
 from maptca.data.features import OBS_ENV_STATE, OBS_STATE, REWARD
 from maptca.sim.robot import ARMS, NUM_ACTUATORS
-from maptca.viz.kinematics import LINK_COLORS, RobotKinematics
+from maptca.viz.kinematics import RobotKinematics, atomic_recording
 
 
 def select_episodes(rows: list[dict], per_pa: int) -> list[dict]:
@@ -45,7 +44,6 @@ def write_dpa_recording(dataset_root: str | Path, out_path: str | Path, per_pa: 
     if per_pa < 1:
         raise ValueError(f"per_pa must be >= 1; got {per_pa}")
     out_path = Path(out_path).resolve()
-    out_path.parent.mkdir(parents=True, exist_ok=True)
     _, rows = read_dpa_meta(dataset_root)
     chosen = select_episodes(rows, per_pa)
     data = load_dpa(dataset_root).hf_dataset.with_format("numpy")
@@ -54,12 +52,9 @@ def write_dpa_recording(dataset_root: str | Path, out_path: str | Path, per_pa: 
     env_state = np.stack(data[OBS_ENV_STATE])
     reward = np.stack(data[REWARD]).reshape(-1)
 
-    tmp = out_path.with_name(f".{out_path.name}.tmp-{os.getpid()}")
-    rec = rr.RecordingStream("maptca_dpa")
-    rec.save(str(tmp))
     kin: dict[str, RobotKinematics] = {}
     step = 0
-    try:
+    with atomic_recording(out_path, "maptca_dpa") as rec:
         for row in chosen:
             k = kin.setdefault(row["task"], RobotKinematics(row["task"]))
             idx = np.flatnonzero(episode_of == row["episode_index"])
@@ -69,8 +64,7 @@ def write_dpa_recording(dataset_root: str | Path, out_path: str | Path, per_pa: 
                 rec.set_time("episode_frame", sequence=t)
                 if t == 0:
                     rec.log("episode", rr.TextLog(title))
-                for arm, segs in k.links(state[i, :NUM_ACTUATORS]).items():
-                    rec.log(f"world/robot/{arm}", rr.LineStrips3D(segs, colors=LINK_COLORS[arm], radii=0.008))
+                k.log(rec, state[i, :NUM_ACTUATORS])
                 rec.log("world/object", rr.Points3D(env_state[i, :3], radii=0.03, colors=(40, 200, 90),
                                                     labels=row["object"]))
                 if row["target"]:
@@ -80,8 +74,4 @@ def write_dpa_recording(dataset_root: str | Path, out_path: str | Path, per_pa: 
                     rec.log("world/target", rr.Clear(recursive=False))
                 rec.log(f"reward/{row['pa']}", rr.Scalars(float(reward[i])))
                 step += 1
-        rec.flush()
-    finally:
-        rec.disconnect()
-    os.replace(tmp, out_path)
     return {"path": str(out_path), "episodes": [int(r["episode_index"]) for r in chosen], "frames": step}

@@ -9,14 +9,13 @@ success, and the episode's outcome.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
 import rerun as rr
 
 from maptca.eval.rollout import EpisodeTrace
-from maptca.viz.kinematics import LINK_COLORS, RobotKinematics
+from maptca.viz.kinematics import RobotKinematics, atomic_recording
 
 OBJECT_COLOR = (40, 200, 90)
 
@@ -26,13 +25,9 @@ def write_eval_recording(episodes: Sequence[tuple[str, EpisodeTrace]], out_path:
     if not episodes:
         raise ValueError("write_eval_recording needs at least one episode")
     out_path = Path(out_path).resolve()
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_name(f".{out_path.name}.tmp-{os.getpid()}")
-    rec = rr.RecordingStream("maptca_eval")
-    rec.save(str(tmp))
     kin: dict[str, RobotKinematics] = {}
     step = 0
-    try:
+    with atomic_recording(out_path, "maptca_eval") as rec:
         for label, tr in episodes:
             k = kin.setdefault(tr.task, RobotKinematics(tr.task))
             index = {key: i for i, key in enumerate(tr.plan_keys)}
@@ -43,8 +38,7 @@ def write_eval_recording(episodes: Sequence[tuple[str, EpisodeTrace]], out_path:
                 rec.set_time("episode_frame", sequence=t)
                 if t == 0:
                     rec.log("episode", rr.TextLog(f"{label}: seed {tr.seed}"))
-                for arm, segs in k.links(tr.qpos[t]).items():
-                    rec.log(f"world/robot/{arm}", rr.LineStrips3D(segs, colors=LINK_COLORS[arm], radii=0.008))
+                k.log(rec, tr.qpos[t])
                 rec.log("world/objects", rr.Points3D(tr.body_pos[t], radii=0.025, colors=OBJECT_COLOR, labels=tr.bodies))
                 for arm, key in tr.active[t].items():
                     if key != prev_active.get(arm):
@@ -63,8 +57,4 @@ def write_eval_recording(episodes: Sequence[tuple[str, EpisodeTrace]], out_path:
             rec.log("episode", rr.TextLog(f"{label}: " + ("every PA succeeded" if not failed
                                                           else f"failed: {', '.join(failed)}"),
                                           level=rr.TextLogLevel.INFO if not failed else rr.TextLogLevel.WARN))
-        rec.flush()
-    finally:
-        rec.disconnect()
-    os.replace(tmp, out_path)
     return {"path": str(out_path), "episodes": [f"{label} seed {tr.seed}" for label, tr in episodes], "frames": step}
