@@ -24,11 +24,12 @@ PRESETS: dict[str, dict[str, Any]] = {
                                         "eval_episodes": 1}},
     }},
     # every asset real at laptop size: enough demos per PA for retrieval and synthesis, 16 LH demos per task,
-    # BC to convergence, a few DA-PPO iterations on both cores, 25 evaluation episodes as in the paper
+    # BC near its best validation loss (25 epochs: within ~15 % of the 50-epoch minimum on every task, half the
+    # time), a few DA-PPO iterations on both cores, 25 evaluation episodes as in the paper
     "default": {"ops": {
         "pa_dataset": {"config": {"rounds": 6}},
         "lh_demo": {"config": {"demos": 16, "max_tries": 40}},
-        "bc_checkpoint": {"config": {"epochs": 50, "window": 8, "d_model": 128, "lh_layers": 2, "threads": 2,
+        "bc_checkpoint": {"config": {"epochs": 25, "window": 8, "d_model": 128, "lh_layers": 2, "threads": 2,
                                      "eval_episodes": 25}},
         "dappo_checkpoint": {"config": {"iterations": 5, "num_envs": 8, "eval_episodes": 25}},
     }},
@@ -43,21 +44,28 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def _with_baselines(ops: dict[str, Any], evaluation: dict[str, Any]) -> dict[str, Any]:
-    """`ops` plus the baselines' sections, copied from MAP-TCA's (the same demo count and training budget)."""
+def _with_baselines(ops: dict[str, Any], evaluation: dict[str, Any], check_episodes: int) -> dict[str, Any]:
+    """`ops` plus the baselines' sections, copied from MAP-TCA's (the same demo count and training budget).
+
+    The baselines' own post-training evaluations are only a sanity check (`check_episodes` each): their Table II
+    numbers come from `eval_report`, on the seeds MAP-TCA is evaluated on."""
     ops = copy.deepcopy(ops)
     ops["lh_teleop_dataset"] = copy.deepcopy(ops["lh_demo"])
     training = {"bc": ops["bc_checkpoint"]["config"], "dappo": ops["dappo_checkpoint"]["config"]}
     for name in ("tca_checkpoint", "damat_checkpoint"):
         ops[name] = {"config": copy.deepcopy(training)}
+        for stage in ("bc", "dappo"):
+            ops[name]["config"][stage]["eval_episodes"] = min(check_episodes,
+                                                              ops[name]["config"][stage].get("eval_episodes", 8))
     ops["eval_report"] = {"config": evaluation}
     return ops
 
 
-for _name, _evaluation in (("smoke", {"episodes": 2, "num_envs": 2, "record_episodes": 1}),
-                           ("default", {"episodes": 25, "num_envs": 8, "record_episodes": 3}),
-                           ("paper", {"episodes": 25, "num_envs": 25, "num_workers": 8, "record_episodes": 3})):
-    PRESETS[_name]["ops"] = _with_baselines(PRESETS[_name]["ops"], _evaluation)
+for _name, _evaluation, _checks in (("smoke", {"episodes": 2, "num_envs": 2, "record_episodes": 1}, 1),
+                                    ("default", {"episodes": 25, "num_envs": 8, "record_episodes": 3}, 5),
+                                    ("paper", {"episodes": 25, "num_envs": 25, "num_workers": 8, "record_episodes": 3},
+                                     25)):
+    PRESETS[_name]["ops"] = _with_baselines(PRESETS[_name]["ops"], _evaluation, _checks)
 
 
 def run_config(preset: str) -> dict[str, Any]:

@@ -45,7 +45,8 @@ TARGET_REFERENCED = ("move", "release", "tilt")   # the spout must end over the 
 TRACKED = ("move", "tilt")   # PAs whose outcome is where a held object's point ends up relative to the target
 TRACK_GAIN, TRACK_MAX = 0.5, 0.006
 CLOSING = 0.5    # trigger value at which a grasp's fingers are closing on the object
-END_TOL = 0.01   # m: how close a moved object must hang to where the demo's did   # steering of a held object onto the demo's path: gain, m per step
+END_TOL = 0.01   # m: how close a moved object must hang to where the demo's did
+SET_DOWN_STEP, SET_DOWN_MAX = 0.003, 0.04   # m: a release lowers the held object this much per step, at most
 HEADED_SHAPES = ("box", "ellipsoid")   # shapes whose yaw matters to a grasp (spheres and cylinders: none)
 
 
@@ -168,8 +169,13 @@ class RetargetingOperator(ScriptedOperator):
         demo_points = self._tracked_points(step, self.source.env_state[frames, :7])
         demo_refs = self.source.env_state[frames, 7:10]
         path = lambda i: self._reference(step)[0] + turn @ (demo_points[i] - demo_refs[i])   # noqa: E731
+        opening = int(np.argmax(cmds[:, 6] < cmds[0, 6] - 1e-3)) if step.pa == "release" else -1
         for i, c in enumerate(cmds):
+            if i == opening and opening > 0:
+                yield from self._set_down(arm, step, obj, row, first + i)
             pos = self.layer.pos[arm] + turn @ c[:3]
+            if i < opening and self._hand_on_container(arm, step.target):
+                pos[2] = max(pos[2], self.layer.pos[arm][2])   # pressing the hand on would squeeze the object out
             if step.pa in TRACKED and self.env.pred.held(arm, step.body):
                 err = path(min(i + 1, len(cmds) - 1)) - self._live_point(step)
                 pos = pos + np.clip(TRACK_GAIN * err, -TRACK_MAX, TRACK_MAX)
@@ -187,6 +193,34 @@ class RetargetingOperator(ScriptedOperator):
                 if float(np.hypot(*err[:2])) < END_TOL:
                     break
                 yield from self._line(arm, self.layer.pos[arm] + err, self.layer.quat[arm], 1.0, speed=0.004)
+        if step.pa == "release":
+            yield from self._watch_rest(arm, step.body)   # judged once it has settled, as the device's release is
+
+    def _set_down(self, arm: str, step: PAStep, obj: str, row: dict, demo_frame: int) -> Iterator:
+        """Before the fingers open, lowers the held object to the height above the container at which the
+        demo let go of its own (bottoms compared: a smaller object hangs lower in the same grip) and dropped
+        from higher up, the opening fingers flick it out over the rim. Stops early when the object rests on
+        something or the hand touches the container."""
+        body, target = step.body, step.target
+        if target not in self.env.h.body_geoms or obj not in CATALOGUE or row["object"] not in CATALOGUE:
+            return   # a zone on the table (nothing to set down in), or sizes unknown
+        demo_pose = self.source.env_state[demo_frame]
+        demo_clearance = demo_pose[2] - demo_pose[9] - CATALOGUE[row["object"]].half_height
+        pred, hand = self.env.pred, self.env.h.hand_geoms[arm]
+        target_z = self._reference(step)[0][2]
+        for _ in range(int(SET_DOWN_MAX / SET_DOWN_STEP)):
+            clearance = self._pos(body)[2] - target_z - CATALOGUE[obj].half_height
+            if (clearance <= demo_clearance or not pred.held(arm, body) or self._hand_on_container(arm, target)
+                    or pred.touching_anything_but(self.env.h.body_geoms[body], hand)):
+                return
+            yield (self.layer.pos[arm] - np.array([0.0, 0.0, SET_DOWN_STEP]), self.layer.quat[arm].copy(),
+                   self.trigger[arm])
+
+    def _hand_on_container(self, arm: str, target: str | None) -> bool:
+        """Whether the thumb bears on the container (on a bowl's floor; not brushing a wall): pressed on, it
+        pries the object out of the fingers. (The ring finger, which holds nothing, may rest on a wall.)"""
+        container = self.env.h.body_geoms.get(target)
+        return container is not None and self.env.pred.bearing_on(self.env.h.thumb_geoms[arm], container)
 
     def _tracked_points(self, step: PAStep, poses: np.ndarray) -> np.ndarray:
         """(T, 3): the tracked point of each object pose (T, 7): the spout tip for a tilt, else the centre."""

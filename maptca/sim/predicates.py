@@ -57,6 +57,21 @@ class Predicates:
         a, b = self._set(geoms_a), self._set(geoms_b)
         return any((g1 in a and g2 in b) or (g2 in a and g1 in b) for g1, g2 in self._pairs)
 
+    def touching_anything_but(self, geoms: np.ndarray, allowed: np.ndarray) -> bool:
+        """Whether any geom of `geoms` is in contact with a geom outside `geoms` and `allowed`."""
+        a, ok = self._set(geoms), self._set(geoms) | self._set(allowed)
+        return any((g1 in a and g2 not in ok) or (g2 in a and g1 not in ok) for g1, g2 in self._pairs)
+
+    def bearing_on(self, geoms_a: np.ndarray, geoms_b: np.ndarray, min_normal_z: float = 0.5) -> bool:
+        """Whether A touches B through a contact whose normal is mostly vertical (A rests on B or B on A; a
+        side brushing a wall does not count)."""
+        a, b = self._set(geoms_a), self._set(geoms_b)
+        con = self.data.contact
+        for i, (g1, g2) in enumerate(self._pairs):
+            if ((g1 in a and g2 in b) or (g2 in a and g1 in b)) and abs(float(con[i].frame[2])) >= min_normal_z:
+                return True
+        return False
+
     def pos(self, body: str) -> np.ndarray:
         return self.data.xpos[self._body(body)]
 
