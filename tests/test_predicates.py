@@ -158,3 +158,20 @@ def test_tilt_is_true_for_the_operators_pour_over_the_held_cup():
     ep = ScriptedOperator(env).run_steps(tuple(upto))
     assert ep.pa_results["right/tilt/kettle"], ep.pa_results
     assert env.pred.held("right", "kettle") and env.pred.pouring()
+
+
+def test_bearing_on_counts_resting_contacts_and_touching_anything_but_ignores_the_allowed_geoms(lifted):
+    env, _ = lifted
+    p, h = env.pred, env.h
+    hand, fruit = h.hand_geoms["right"], h.body_geoms["obj_b"]
+    # held up in the air: the fruit touches the hand and nothing else, and the hand bears on nothing
+    assert p.touching(hand, fruit)
+    assert not p.touching_anything_but(fruit, hand)
+    assert p.touching_anything_but(fruit, np.array([], dtype=int))
+    assert not p.bearing_on(h.thumb_geoms["right"], h.body_geoms["bowl"])
+    # the other fruit lies in the bowl (left at rest in it): its contact with the bowl is a resting one
+    other = _env("lh1")
+    _place(other, "obj_a", other.pred.region("bowl").centre + np.array([0, 0, 0.06]))
+    assert other.pred.bearing_on(other.h.body_geoms["obj_a"], other.h.body_geoms["bowl"])
+    assert not other.pred.touching_anything_but(other.h.body_geoms["obj_a"], other.h.body_geoms["bowl"])
+    assert not other.pred.bearing_on(other.h.body_geoms["obj_a"], other.h.thumb_geoms["left"])
