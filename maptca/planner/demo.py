@@ -33,6 +33,7 @@ from maptca.sim.env import BimanualEnv, EnvConfig
 from maptca.sim.geometry import mat_to_quat, quat_to_mat, yaw_of
 from maptca.sim.ik import ArmIK
 from maptca.sim.objects import CATALOGUE
+from maptca.sim.predicates import DRAWER_CLOSED
 from maptca.sim.plans import PAStep
 from maptca.sim.robot import ARMS, arm_slice
 from maptca.sim.scene import compile_scene
@@ -47,6 +48,7 @@ TRACK_GAIN, TRACK_MAX = 0.5, 0.006
 CLOSING = 0.5    # trigger value at which a grasp's fingers are closing on the object
 END_TOL = 0.01   # m: how close a moved object must hang to where the demo's did
 SET_DOWN_STEP, SET_DOWN_MAX = 0.003, 0.04   # m: a release lowers the held object this much per step, at most
+PUSH_STEP, PUSH_EXTRA_MAX = 0.003, 0.08      # m: a drawer push that fell short goes on this much per step, at most
 HEADED_SHAPES = ("box", "ellipsoid")   # shapes whose yaw matters to a grasp (spheres and cylinders: none)
 
 
@@ -170,7 +172,10 @@ class RetargetingOperator(ScriptedOperator):
         demo_refs = self.source.env_state[frames, 7:10]
         path = lambda i: self._reference(step)[0] + turn @ (demo_points[i] - demo_refs[i])   # noqa: E731
         opening = int(np.argmax(cmds[:, 6] < cmds[0, 6] - 1e-3)) if step.pa == "release" else -1
+        push_end, push_dir = self._push_stroke(step, self.source.env_state[frames, :3], turn)
         for i, c in enumerate(cmds):
+            if i == push_end:
+                yield from self._push_home(arm, push_dir)
             if i == opening and opening > 0:
                 yield from self._set_down(arm, step, obj, row, first + i)
             pos = self.layer.pos[arm] + turn @ c[:3]
@@ -215,6 +220,29 @@ class RetargetingOperator(ScriptedOperator):
                 return
             yield (self.layer.pos[arm] - np.array([0.0, 0.0, SET_DOWN_STEP]), self.layer.quat[arm].copy(),
                    self.trigger[arm])
+
+    @staticmethod
+    def _push_stroke(step: PAStep, demo_pos: np.ndarray, turn: np.ndarray) -> tuple[int, np.ndarray | None]:
+        """For a drawer push: the frame at which the demo's drawer came to its end (then the hand withdraws) and
+        the horizontal direction it slid in; (-1, None) for every other step."""
+        if step.pa != "push" or step.body != "drawer":
+            return -1, None
+        moved = demo_pos[:, :2] - demo_pos[0, :2]
+        dist = np.linalg.norm(moved, axis=1)
+        end = int(np.argmax(dist >= dist.max() - 1e-3))
+        if dist[end] < 0.01:
+            return -1, None
+        d = turn[:2, :2] @ (moved[end] / dist[end])
+        return end + 1, np.array([d[0], d[1], 0.0])
+
+    def _push_home(self, arm: str, direction: np.ndarray) -> Iterator:
+        """Closed loop on the push demo's end state (the drawer shut): the hand never quite follows the demo's
+        stroke, and one that falls short leaves the drawer ajar."""
+        pred = self.env.pred
+        for _ in range(int(PUSH_EXTRA_MAX / PUSH_STEP)):
+            if pred.drawer_opening() <= 0.5 * DRAWER_CLOSED:
+                return
+            yield self.layer.pos[arm] + PUSH_STEP * direction, self.layer.quat[arm].copy(), self.trigger[arm]
 
     def _hand_on_container(self, arm: str, target: str | None) -> bool:
         """Whether the thumb bears on the container (on a bowl's floor; not brushing a wall): pressed on, it
