@@ -24,7 +24,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                                         "eval_episodes": 1}},
     }},
     # every asset real at laptop size: enough demos per PA for retrieval and synthesis, 16 LH demos per task,
-    # BC near its best validation loss (25 epochs: within ~15 % of the 50-epoch minimum on every task, half the
+    # BC near its best validation loss (25 epochs: within ~25 % of the 50-epoch minimum on every task, half the
     # time), a few DA-PPO iterations on both cores, 25 evaluation episodes as in the paper
     "default": {"ops": {
         "pa_dataset": {"config": {"rounds": 6}},
