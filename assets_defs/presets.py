@@ -55,8 +55,7 @@ def _with_baselines(ops: dict[str, Any], evaluation: dict[str, Any], check_episo
     for name in ("tca_checkpoint", "damat_checkpoint"):
         ops[name] = {"config": copy.deepcopy(training)}
         for stage in ("bc", "dappo"):
-            ops[name]["config"][stage]["eval_episodes"] = min(check_episodes,
-                                                              ops[name]["config"][stage].get("eval_episodes", 8))
+            ops[name]["config"][stage]["eval_episodes"] = check_episodes
     ops["eval_report"] = {"config": evaluation}
     return ops
 

@@ -171,12 +171,12 @@ class RetargetingOperator(ScriptedOperator):
         demo_points = self._tracked_points(step, self.source.env_state[frames, :7])
         demo_refs = self.source.env_state[frames, 7:10]
         path = lambda i: self._reference(step)[0] + turn @ (demo_points[i] - demo_refs[i])   # noqa: E731
-        opening = int(np.argmax(cmds[:, 6] < cmds[0, 6] - 1e-3)) if step.pa == "release" else -1
+        opening = self._opening_frame(cmds) if step.pa == "release" else -1
         push_end, push_dir = self._push_stroke(step, self.source.env_state[frames, :3], turn)
         for i, c in enumerate(cmds):
             if i == push_end:
                 yield from self._push_home(arm, push_dir)
-            if i == opening and opening > 0:
+            if i == opening:
                 yield from self._set_down(arm, step, obj, row, first + i)
             pos = self.layer.pos[arm] + turn @ c[:3]
             if i < opening and self._hand_on_container(arm, step.target):
@@ -210,16 +210,15 @@ class RetargetingOperator(ScriptedOperator):
         if target not in self.env.h.body_geoms or obj not in CATALOGUE or row["object"] not in CATALOGUE:
             return   # a zone on the table (nothing to set down in), or sizes unknown
         demo_pose = self.source.env_state[demo_frame]
-        demo_clearance = demo_pose[2] - demo_pose[9] - CATALOGUE[row["object"]].half_height
+        demo_clearance = demo_pose[2] - self._reference(step, demo_pose)[0][2] - CATALOGUE[row["object"]].half_height
         pred, hand = self.env.pred, self.env.h.hand_geoms[arm]
         target_z = self._reference(step)[0][2]
-        for _ in range(int(SET_DOWN_MAX / SET_DOWN_STEP)):
+
+        def settled() -> bool:
             clearance = self._pos(body)[2] - target_z - CATALOGUE[obj].half_height
-            if (clearance <= demo_clearance or not pred.held(arm, body) or self._hand_on_container(arm, target)
-                    or pred.touching_anything_but(self.env.h.body_geoms[body], hand)):
-                return
-            yield (self.layer.pos[arm] - np.array([0.0, 0.0, SET_DOWN_STEP]), self.layer.quat[arm].copy(),
-                   self.trigger[arm])
+            return (clearance <= demo_clearance or not pred.held(arm, body) or self._hand_on_container(arm, target)
+                    or pred.touching_anything_but(self.env.h.body_geoms[body], hand))
+        yield from self._creep(arm, np.array([0.0, 0.0, -SET_DOWN_STEP]), SET_DOWN_MAX, settled)
 
     @staticmethod
     def _push_stroke(step: PAStep, demo_pos: np.ndarray, turn: np.ndarray) -> tuple[int, np.ndarray | None]:
@@ -238,11 +237,21 @@ class RetargetingOperator(ScriptedOperator):
     def _push_home(self, arm: str, direction: np.ndarray) -> Iterator:
         """Closed loop on the push demo's end state (the drawer shut): the hand never quite follows the demo's
         stroke, and one that falls short leaves the drawer ajar."""
-        pred = self.env.pred
-        for _ in range(int(PUSH_EXTRA_MAX / PUSH_STEP)):
-            if pred.drawer_opening() <= 0.5 * DRAWER_CLOSED:
+        yield from self._creep(arm, PUSH_STEP * direction, PUSH_EXTRA_MAX,
+                               lambda: self.env.pred.drawer_opening() <= 0.5 * DRAWER_CLOSED)
+
+    def _creep(self, arm: str, delta: np.ndarray, max_dist: float, done: Callable[[], bool]) -> Iterator:
+        """Moves the hand by `delta` per step, grip and orientation held, until `done()` or `max_dist`."""
+        for _ in range(int(max_dist / np.linalg.norm(delta))):
+            if done():
                 return
-            yield self.layer.pos[arm] + PUSH_STEP * direction, self.layer.quat[arm].copy(), self.trigger[arm]
+            yield self.layer.pos[arm] + delta, self.layer.quat[arm].copy(), self.trigger[arm]
+
+    @staticmethod
+    def _opening_frame(cmds: np.ndarray) -> int:
+        """The first frame at which a release demo's fingers start to open; -1 if they never do."""
+        opens = cmds[:, 6] < cmds[0, 6] - 1e-3
+        return int(np.argmax(opens)) if opens.any() else -1
 
     def _hand_on_container(self, arm: str, target: str | None) -> bool:
         """Whether the thumb bears on the container (on a bowl's floor; not brushing a wall): pressed on, it
