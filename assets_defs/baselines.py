@@ -13,8 +13,8 @@ from assets_defs.lh_demo import LHDemoConfig, collect_demos_until, lh_dataset_ch
 from assets_defs.partitions import task_partitions
 from assets_defs.resources import Storage
 from assets_defs.training import (BC_MODULES, DAPPO_MODULES, BCCheckpointConfig, DAPPOCheckpointConfig,
-                                  bc_settings, policy_file_check, ppo_settings, training_metadata,
-                                  training_tags)
+                                  bc_settings, checkpoint_eval, policy_file_check, ppo_settings,
+                                  training_metadata, training_tags)
 from maptca.sim.tasks import TASKS
 
 TELEOP_CODE_VERSION = code_version_of("maptca.baselines.teleop", "maptca.baselines.handwritten", "maptca.planner.demo",
@@ -80,13 +80,13 @@ def _train_baseline(context: AssetExecutionContext, config: BaselineCheckpointCo
     tracker = storage.tracker(task)
     bc_summary = run_bc_stage(data, sizes, bc, config.bc.val_fraction, bc_out, storage.path("work", asset_name, task, "bc"),
                               tracker, training_tags(context, f"{method}/bc", BASELINE_CODE_VERSION),
-                              config.bc.eval_episodes, config.bc.eval_seed, Embedder(), num_envs=config.bc.eval_envs,
+                              checkpoint_eval(config.bc, storage), Embedder(),
                               on_epoch_end=lambda e: context.log.info(f"{method} BC epoch {e}/{config.bc.epochs}"),
                               run_name=f"{asset_name}/bc")
     summary = run_dappo_stage(data, bc_out, ppo_settings(config.dappo), out,
                               storage.path("work", asset_name, task, "dappo"), tracker,
-                              training_tags(context, method, BASELINE_CODE_VERSION), config.dappo.eval_episodes,
-                              config.dappo.eval_seed, run_name=asset_name,
+                              training_tags(context, method, BASELINE_CODE_VERSION),
+                              checkpoint_eval(config.dappo, storage), run_name=asset_name,
                               on_iteration_end=lambda i: context.log.info(
                                   f"{method} DA-PPO iteration {i}/{config.dappo.iterations}"))
     context.log.info(f"{method} {task}: BC PA success {bc_summary['eval']['average_pa_success']:.2f}, "

@@ -21,14 +21,14 @@ from assets_defs.code_version import code_version_of
 from assets_defs.partitions import seen_task, task_to_variants, variant_partitions
 from assets_defs.planner import _load_reply, lh_plan
 from assets_defs.resources import Storage
-from assets_defs.training import _device, dappo_checkpoint
+from assets_defs.training import EVAL_SEED, _device, dappo_checkpoint
 from maptca.sim.tasks import variant
 
 EVAL_CODE_VERSION = code_version_of("maptca.eval.compare", "maptca.eval.report", "maptca.eval.rollout",
                                     "maptca.viz.rerun_eval", "maptca.viz.plots", "maptca.policy.runtime")
 TABLE_CODE_VERSION = code_version_of("maptca.eval.report", "maptca.viz.plots")
 REPORT_FILE, TABLE_MD, TABLE_JSON = "report.json", "table_ii.md", "table_ii.json"
-DEFAULT_SEED = 20_000   # evaluation seeds: apart from the training assets' quick evaluations (10 000...)
+DEFAULT_SEED = EVAL_SEED   # the checkpoints' checks run on these seeds too (see EVAL_SEED)
 
 
 class EvalReportConfig(Config):
@@ -104,7 +104,7 @@ def eval_report(context: AssetExecutionContext, config: EvalReportConfig, storag
         for ck, (policy, meta) in zip(checkpoints, loaded):
             context.log.info(f"evaluating {ck.method} on {partition}: {len(seeds)} episodes")
             report, _, traces = evaluate_method(ck, policy, meta, partition, task, objects, seeds, config.num_envs,
-                                                workers, config.record_episodes)
+                                                workers, config.record_episodes, cache_dir=storage.path("eval_cache"))
             if traces:
                 rec = write_eval_recording([(f"{ck.method} {partition}", t) for t in traces],
                                            tmp / "recordings" / f"{_metric(ck.method)}.rrd")

@@ -30,8 +30,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "pa_dataset": {"config": {"rounds": 6}},
         "lh_demo": {"config": {"demos": 16, "max_tries": 40}},
         "bc_checkpoint": {"config": {"epochs": 25, "window": 8, "d_model": 128, "lh_layers": 2, "threads": 2,
-                                     "eval_episodes": 25}},
-        "dappo_checkpoint": {"config": {"iterations": 5, "num_envs": 8, "eval_episodes": 25}},
+                                     "eval_episodes": 25, "eval_envs": 25}},
+        "dappo_checkpoint": {"config": {"iterations": 5, "num_envs": 8, "eval_episodes": 25, "eval_envs": 25}},
     }},
     # the paper's scale: 500 parallel envs (a GPU box: add --set dappo_checkpoint.device=cuda), 50 LH demos
     "paper": {"ops": {
@@ -61,7 +61,7 @@ def _with_baselines(ops: dict[str, Any], evaluation: dict[str, Any], check_episo
 
 
 for _name, _evaluation, _checks in (("smoke", {"episodes": 2, "num_envs": 2, "record_episodes": 1}, 1),
-                                    ("default", {"episodes": 25, "num_envs": 8, "record_episodes": 3}, 5),
+                                    ("default", {"episodes": 25, "num_envs": 25, "record_episodes": 3}, 5),
                                     ("paper", {"episodes": 25, "num_envs": 25, "num_workers": 8, "record_episodes": 3},
                                      25)):
     PRESETS[_name]["ops"] = _with_baselines(PRESETS[_name]["ops"], _evaluation, _checks)

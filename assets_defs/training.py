@@ -39,11 +39,17 @@ def _device(v: str) -> str:
     return v
 
 
+# The first seed of eval_report's episodes, which the checkpoints' own checks share: nothing is selected on a
+# check, and MAP-TCA's DA-PPO check is then the very evaluation eval_report reports (kept in the eval cache).
+EVAL_SEED = 20_000
+
+
 class _TrainingConfig(Config):
     """What both training assets share: the evaluation of the checkpoint, the seed and where torch runs."""
 
     eval_episodes: int = Field(default=8, ge=1, description="evaluation episodes of the checkpoint")
-    eval_seed: int = Field(default=10_000, description="first seed of the evaluation episodes")
+    eval_seed: int = Field(default=EVAL_SEED, description="first seed of the evaluation episodes")
+    eval_envs: int = Field(default=8, ge=1, description="parallel envs of the evaluation")
     seed: int = 0
     device: str = "cpu"
     threads: int = Field(default=1, ge=1, description="torch threads of the learning steps")
@@ -67,7 +73,6 @@ class BCCheckpointConfig(_TrainingConfig):
     d_model: int = Field(default=64, ge=8)
     n_heads: int = Field(default=4, ge=1)
     lh_layers: int = Field(default=1, ge=1, description="self-attention layers of the LH context encoder")
-    eval_envs: int = Field(default=8, ge=1)
 
 
 class DAPPOCheckpointConfig(_TrainingConfig):
@@ -85,6 +90,14 @@ class DAPPOCheckpointConfig(_TrainingConfig):
     reward_scale: float = Field(default=0.1, gt=0)
     critic_warmup: int = Field(default=1, ge=0, description="first iterations that train only the critic head")
     target_kl: float = Field(default=0.02, ge=0, description="update epochs stop past this approximate KL (0: off)")
+
+
+def checkpoint_eval(config: _TrainingConfig, storage: Storage):
+    """The closed-loop check a training config asks for, its results kept in the storage's eval cache."""
+    from maptca.train.stages import CheckpointEval
+
+    return CheckpointEval(config.eval_episodes, config.eval_seed, config.eval_envs,
+                          cache_dir=storage.path("eval_cache"))
 
 
 def bc_settings(config: BCCheckpointConfig, **sizes):
@@ -153,7 +166,7 @@ def bc_checkpoint(context: AssetExecutionContext, config: BCCheckpointConfig, st
     out = storage.path("bc_checkpoint", partition)
     summary = run_bc_stage(data, sizes, bc, config.val_fraction, out, storage.path("work", "bc_checkpoint", partition),
                            storage.tracker(partition), training_tags(context, "MAP-TCA/bc", BC_CODE_VERSION),
-                           config.eval_episodes, config.eval_seed, Embedder(), num_envs=config.eval_envs,
+                           checkpoint_eval(config, storage), Embedder(),
                            on_epoch_end=lambda e: context.log.info(f"BC epoch {e}/{config.epochs}"))
     context.log.info(f"BC {partition}: val loss {summary['final']['losses/bc_val_loss']:.4f}, "
                      f"PA success {summary['eval']['average_pa_success']:.2f}")
@@ -176,7 +189,7 @@ def dappo_checkpoint(context: AssetExecutionContext, config: DAPPOCheckpointConf
     out = storage.path("dappo_checkpoint", partition)
     summary = run_dappo_stage(data, bc_dir, ppo, out, storage.path("work", "dappo_checkpoint", partition),
                               storage.tracker(partition), training_tags(context, "MAP-TCA", DAPPO_CODE_VERSION),
-                              config.eval_episodes, config.eval_seed,
+                              checkpoint_eval(config, storage),
                               on_iteration_end=lambda i: context.log.info(f"DA-PPO iteration {i}/{config.iterations}"))
     context.log.info(f"DA-PPO {partition}: PA success {summary['eval']['average_pa_success']:.2f}")
     return MaterializeResult(metadata=training_metadata(summary, out))

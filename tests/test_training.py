@@ -205,7 +205,7 @@ def test_bc_stage_mlflow_run_has_metrics_tags_and_checkpoint(lh1, tmp_path):
 
     from assets_defs.training import BC_CODE_VERSION, training_tags
     from maptca.tracking import Tracker
-    from maptca.train.stages import METRICS_FILE, POLICY_FILE, run_bc_stage
+    from maptca.train.stages import METRICS_FILE, POLICY_FILE, CheckpointEval, run_bc_stage
 
     context = SimpleNamespace(run=SimpleNamespace(run_id="dagster-run-1"), asset_key=AssetKey("bc_checkpoint"),
                               partition_key="lh1")
@@ -213,12 +213,12 @@ def test_bc_stage_mlflow_run_has_metrics_tags_and_checkpoint(lh1, tmp_path):
     tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
     cfg = BCConfig(epochs=3, batch_size=128, threads=1)
     out, work = tmp_path / "bc_checkpoint" / "lh1", tmp_path / "work"
-    args = (lh1.data, SIZES, cfg, 0.5, out, work, tracker, tags, 1, 10_000, lh1.embedder)
+    args = (lh1.data, SIZES, cfg, 0.5, out, work, tracker, tags, CheckpointEval(1, 10_000, num_envs=1), lh1.embedder)
 
     # interrupted after epoch 2, then run again: one MLflow run, continued, with no gaps or duplicate steps
     with pytest.raises(Interrupt):
-        run_bc_stage(*args, num_envs=1, on_epoch_end=_interrupt_after(2))
-    summary = run_bc_stage(*args, num_envs=1)
+        run_bc_stage(*args, on_epoch_end=_interrupt_after(2))
+    summary = run_bc_stage(*args)
 
     client = MlflowClient(tracking_uri=tracker.uri)
     run = client.get_run(summary["mlflow_run_id"])
@@ -270,3 +270,36 @@ def test_corrupted_checkpoint_raises_checkpoint_error_naming_the_file(lh1, tmp_p
     policy, meta = load_policy(good)
     _assert_same_state(policy.state_dict(), lh1.policy.state_dict())
     assert meta == {"horizon": 1}
+
+
+# --- the evaluation cache ---------------------------------------------------------------------------------------
+def test_evaluation_cache_returns_the_kept_result_and_misses_on_other_weights_or_seeds(lh1, tmp_path):
+    import json
+
+    from maptca.eval.rollout import evaluate_policy
+
+    cache, seeds = tmp_path / "eval_cache", [10_000, 10_001]
+    policy = copy.deepcopy(lh1.policy)
+    first = evaluate_policy(policy, lh1.spec, seeds, num_envs=2, num_workers=0, progress=False, cache_dir=cache)
+    (kept,) = cache.glob("*.json")
+    # mark the kept result: a second evaluation that returns the mark read it instead of running the episodes
+    blob = json.loads(kept.read_text())
+    kept.write_text(json.dumps({**blob, "returns": [-123.0, -456.0]}))
+    # a reloaded copy of the same weights is the same policy to the cache
+    reloaded, _ = load_policy(save_policy(policy, tmp_path / "policy.pt", {"horizon": 1}))
+    again = evaluate_policy(reloaded, lh1.spec, seeds, num_envs=2, num_workers=0, progress=False, cache_dir=cache)
+    assert again.returns.tolist() == [-123.0, -456.0]
+    assert again.done.tolist() == first.done.tolist() and again.plan_keys == first.plan_keys
+    # other seeds, or other weights: evaluated (the mark is not returned) and kept beside the first
+    other = evaluate_policy(policy, lh1.spec, seeds[:1], num_envs=1, num_workers=0, progress=False, cache_dir=cache)
+    assert other.returns[0] == pytest.approx(first.returns[0])
+    with torch.no_grad():
+        policy.head[1].bias.add_(0.5)
+    moved = evaluate_policy(policy, lh1.spec, seeds, num_envs=2, num_workers=0, progress=False, cache_dir=cache)
+    assert moved.returns.tolist() != [-123.0, -456.0]
+    assert len(list(cache.glob("*.json"))) == 3
+    # a damaged kept file is evaluated again and replaced, not trusted
+    kept.write_text("{not json")
+    redone = evaluate_policy(reloaded, lh1.spec, seeds, num_envs=2, num_workers=0, progress=False, cache_dir=cache)
+    assert redone.returns.tolist() == pytest.approx(first.returns.tolist())
+    assert json.loads(kept.read_text())["returns"] == pytest.approx(first.returns.tolist())

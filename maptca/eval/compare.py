@@ -48,12 +48,15 @@ def load_checkpoints(checkpoints: Sequence[MethodCheckpoint], device: str = "cpu
 
 def evaluate_method(ckpt: MethodCheckpoint, policy, meta: dict, partition: str, task: str, objects: tuple[str, ...],
                     seeds: Sequence[int], num_envs: int, num_workers: int | None, record: int = 0,
-                    progress: bool = True) -> tuple[dict, EvalResult, list[EpisodeTrace]]:
-    """Evaluates the checkpoint's loaded `policy` on `seeds`; returns its report (`method_report` plus what it
-    was run with), the raw result, and traces of `record` of the episodes (failures first)."""
+                    progress: bool = True, cache_dir: str | Path | None = None
+                    ) -> tuple[dict, EvalResult, list[EpisodeTrace]]:
+    """Evaluates the checkpoint's loaded `policy` on `seeds` (a result kept in `cache_dir` is reused); returns its
+    report (`method_report` plus what it was run with), the raw result, and traces of `record` of the episodes
+    (failures first)."""
     spec = PolicyEnvSpec(task, tuple(objects), ckpt.reply.model_dump_json(), int(meta["horizon"]),
                          policy.config.max_plan_steps)
-    result = evaluate_policy(policy, spec, seeds, num_envs=num_envs, num_workers=num_workers, progress=progress)
+    result = evaluate_policy(policy, spec, seeds, num_envs=num_envs, num_workers=num_workers, progress=progress,
+                             cache_dir=cache_dir)
     report = {**method_report(result.plan_keys, result.done, partition), "method": ckpt.method,
               "trained_on": ckpt.trained_on, "checkpoint": str(ckpt.policy_file), "horizon": spec.horizon,
               "seeds": list(result.seeds), "mean_return": float(np.mean(result.returns)),

@@ -3,8 +3,11 @@ step counted by the env's own predicates (a step counts once it latched in plan 
 
 from __future__ import annotations
 
+import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -15,6 +18,8 @@ from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.vector import VectorEnv
 from maptca.train.checkpoint import torch_threads
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -44,16 +49,33 @@ class EvalResult:
 
 @torch.inference_mode()
 def evaluate_policy(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int], num_envs: int = 8,
-                    num_workers: int | None = None, deterministic: bool = True, progress: bool = True) -> EvalResult:
-    """Runs one episode per seed (the Gaussian's mean when `deterministic`), `num_envs` at a time."""
+                    num_workers: int | None = None, deterministic: bool = True, progress: bool = True,
+                    cache_dir: str | Path | None = None) -> EvalResult:
+    """Runs one episode per seed (the Gaussian's mean when `deterministic`), `num_envs` at a time.
+
+    With `cache_dir`, a result stored there for the same policy, spec, seeds and code (`maptca.eval.cache`)
+    is returned without running anything, and a new result is stored."""
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("evaluate_policy needs at least one seed")
+    if num_envs < 1:
+        raise ValueError(f"evaluate_policy: num_envs must be >= 1; got {num_envs}")
     policy.eval()
+    key = None
+    if cache_dir is not None:
+        from maptca.eval.cache import evaluation_key, load_result, store_result   # the cache imports EvalResult
+
+        key = evaluation_key(policy, spec, seeds, deterministic)
+        if (hit := load_result(cache_dir, key)) is not None:
+            log.info("evaluation of %d seeds from the cache (%s)", len(seeds), key)
+            return hit
     device = next(policy.parameters()).device
     gen = torch.Generator().manual_seed(0)
     with torch_threads(1):   # the other core steps the worker's envs
-        return _run(policy, spec, seeds, num_envs, num_workers, deterministic, progress, device, gen)
+        result = _run(policy, spec, seeds, num_envs, num_workers, deterministic, progress, device, gen)
+    if key is not None:
+        store_result(cache_dir, key, result)
+    return result
 
 
 def _act(policy: TCAPolicy, va: np.ndarray, progress: np.ndarray, r_now: np.ndarray, deterministic: bool,
@@ -66,7 +88,10 @@ def _act(policy: TCAPolicy, va: np.ndarray, progress: np.ndarray, r_now: np.ndar
 
 
 def _run(policy, spec, seeds, num_envs, num_workers, deterministic, progress, device, gen) -> EvalResult:
-    n = min(num_envs, len(seeds))
+    # as few rounds as num_envs allows, split evenly: 25 seeds on 8 envs run 4 rounds of 7, not 3 of 8 and a
+    # round of 8 envs (a full horizon of physics) for the last seed
+    rounds = math.ceil(len(seeds) / num_envs)
+    n = math.ceil(len(seeds) / rounds)
     num_workers = None if num_workers is None else min(num_workers, n)
     done_rows, returns, lengths, keys = [], [], [], None
     with VectorEnv(spec, n, num_workers) as venv:

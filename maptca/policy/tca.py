@@ -95,7 +95,7 @@ class PrimitiveContextEncoder(nn.Module):
         demo_reward (K,) R_LLM(s_t), r_now (B,) R_LLM(o_t) -> K_PA = V_PA (B, S, d)."""
         B, S = progress.shape[:2]
         dynamic = torch.cat([progress, r_now[:, None, None].expand(B, S, 1)], dim=-1)        # (B, S, 4)
-        plan = self.plan_static_embed(plan_static) + self.plan_pe + self.plan_dynamic_embed(dynamic)   # (B, S, d)
+        plan = self.plan_static_embed(plan_static) + self.plan_pe[:S] + self.plan_dynamic_embed(dynamic)   # (B, S, d)
         hp = self.plan_attn(plan, src_key_padding_mask=plan_pad.expand(B, -1))               # (B, S, d)
         demo = self.demo_embed(torch.cat([demo_static, demo_reward[:, None]], dim=-1)) + self.demo_pe   # (K, d)
         hd = self.demo_attn(demo[None])                                                       # (1, K, d)
@@ -185,10 +185,14 @@ class TCAPolicy(nn.Module):
                                  f"{None if progress is None else tuple(progress.shape)}")
             if r_now is None or r_now.shape != (B,):
                 raise ValueError(f"r_now must have shape ({B},); got {None if r_now is None else tuple(r_now.shape)}")
-            kv = self.pa(self.plan_static, self.plan_pad, progress, self.demo_static, self.demo_reward, r_now)
-            x = self.decoder(q_lh, kv, self.plan_pad.expand(B, -1))
+            # The padding is a suffix and masked wherever it is a key, so the plan's real tokens are computed
+            # exactly without it; and only the last VA frame's query is decoded (the head reads no other).
+            n = self.plan_steps
+            kv = self.pa(self.plan_static[:n], self.plan_pad[:n], progress[:, :n], self.demo_static,
+                         self.demo_reward, r_now)
+            x = self.decoder(q_lh[:, -1:], kv, self.plan_pad[:n].expand(B, -1))
         else:
-            x = q_lh + self.decoder(q_lh)
+            x = q_lh[:, -1:] + self.decoder(q_lh[:, -1:])
         return self.head(x[:, -1]), value
 
     def normalize_action(self, action: torch.Tensor) -> torch.Tensor:

@@ -65,6 +65,23 @@ def eval_seeds(episodes: int, seed0: int) -> list[int]:
     return list(range(seed0, seed0 + episodes))
 
 
+@dataclass(frozen=True)
+class CheckpointEval:
+    """The closed-loop check of a trained checkpoint: `episodes` episodes on seeds from `seed0`, `num_envs` envs
+    on `num_workers` processes (None: the vector env's default), results kept in `cache_dir` (None: not kept;
+    see `maptca.eval.cache`)."""
+
+    episodes: int
+    seed0: int
+    num_envs: int = 8
+    num_workers: int | None = None
+    cache_dir: Path | None = None
+
+    def run(self, policy, spec) -> EvalResult:
+        return evaluate_policy(policy, spec, eval_seeds(self.episodes, self.seed0), num_envs=self.num_envs,
+                               num_workers=self.num_workers, cache_dir=self.cache_dir)
+
+
 def _eval_summary(result: EvalResult) -> dict:
     return {"episodes": result.episodes, "seeds": result.seeds, "pa_success": result.pa_success(),
             "average_pa_success": result.average_pa_success(), "task_success": result.task_success(),
@@ -80,8 +97,8 @@ def _mlflow_run_id(work: Path, key: str) -> str | None:
 
 
 def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: float, out_dir: Path, work_dir: Path,
-                 tracker: Tracker, tags: dict[str, str], eval_episodes: int, eval_seed0: int, embedder,
-                 num_envs: int = 8, on_epoch_end=None, run_name: str = "bc_checkpoint") -> dict:
+                 tracker: Tracker, tags: dict[str, str], evaluation: CheckpointEval, embedder,
+                 on_epoch_end=None, run_name: str = "bc_checkpoint") -> dict:
     """BC on LH_demo: writes policy.pt, metrics.json and curves.png to `out_dir` atomically; returns the summary.
     `run_name`: the MLflow run's name, before ``/<partition>``."""
     episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, [s.arm for s in data.reply.steps])
@@ -98,7 +115,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     with tracker.run(f"{run_name}/{data.partition}", tags, params, _mlflow_run_id(work_dir, key)) as run:
         (work_dir / MLFLOW_RUN_FILE).write_text(f"{key} {run.run_id}")
         result = train_bc(policy, train, val, config, work_dir / STATE_FILE, key, metrics=run, on_epoch_end=on_epoch_end)
-        ev = evaluate_policy(policy, data.env_spec(S), eval_seeds(eval_episodes, eval_seed0), num_envs=num_envs)
+        ev = evaluation.run(policy, data.env_spec(S))
         summary = {"method": "bc", "partition": data.partition, "final": result.final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "train_samples": len(train),
                    "val_samples": len(val), "params": params, "mlflow_run_id": run.run_id,
@@ -118,7 +135,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
 
 
 def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: Path, work_dir: Path,
-                    tracker: Tracker, tags: dict[str, str], eval_episodes: int, eval_seed0: int,
+                    tracker: Tracker, tags: dict[str, str], evaluation: CheckpointEval,
                     on_iteration_end=None, run_name: str = "dappo_checkpoint") -> dict:
     """DA-PPO from the BC policy in `bc_dir`: writes policy.pt, metrics.json and curves.png to `out_dir`."""
     policy, meta = load_policy(bc_dir / POLICY_FILE, config.device)
@@ -138,8 +155,7 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
         (work_dir / MLFLOW_RUN_FILE).write_text(f"{key} {run.run_id}")
         result = train_dappo(policy, spec, demos, config, work_dir / STATE_FILE, key, metrics=run,
                              on_iteration_end=on_iteration_end)
-        ev = evaluate_policy(policy, spec, eval_seeds(eval_episodes, eval_seed0), num_envs=config.num_envs,
-                             num_workers=config.num_workers)
+        ev = evaluation.run(policy, spec)
         final = result.history[-1] if result.history else {}
         summary = {"method": "dappo", "partition": data.partition, "final": final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "global_step": result.global_step,

@@ -1,0 +1,78 @@
+"""Evaluation results kept on disk under a key of everything that determines them, so that one policy is
+never evaluated twice on the same episodes: `make run` evaluates MAP-TCA's DA-PPO checkpoint once, in its
+training asset's check, and ``eval_report`` reads that result when it asks for the same seeds.
+
+The key is a sha256 of the policy's weights and sizes, the env spec (task, objects, plan and reward, horizon),
+the seeds, the action mode (mean or sampled), the torch device type, and the source of the whole ``maptca``
+package plus the robot models: any code change is a miss, never a stale hit.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import asdict
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from maptca.eval.rollout import EvalResult
+from maptca.policy.runtime import PolicyEnvSpec
+from maptca.policy.tca import TCAPolicy
+from maptca.sim.scene import models_dir
+
+PACKAGE_ROOT = Path(__file__).resolve().parents[1]
+
+
+@lru_cache(maxsize=1)
+def source_digest() -> str:
+    """sha256 of every source file of ``maptca`` and every robot model file (names and contents)."""
+    digest = hashlib.sha256()
+    for root, pattern in ((PACKAGE_ROOT, "**/*.py"), (models_dir(), "**/*")):
+        for path in sorted(p for p in root.glob(pattern) if p.is_file() and "__pycache__" not in p.parts):
+            digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+def policy_digest(policy: TCAPolicy) -> str:
+    """sha256 of the policy's sizes and of every parameter and buffer (a saved and reloaded policy hashes the same)."""
+    digest = hashlib.sha256(json.dumps(policy.config.to_dict(), sort_keys=True).encode())
+    for name, tensor in sorted(policy.state_dict().items()):
+        t = tensor.detach().to("cpu").contiguous()
+        digest.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode() + t.numpy().tobytes())
+    return digest.hexdigest()
+
+
+def evaluation_key(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int], deterministic: bool) -> str:
+    device = next(policy.parameters()).device.type
+    blob = json.dumps({"policy": policy_digest(policy), "spec": asdict(spec), "seeds": [int(s) for s in seeds],
+                       "deterministic": deterministic, "device": device, "source": source_digest()}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:32]
+
+
+def load_result(cache_dir: str | Path, key: str) -> EvalResult | None:
+    """The stored result of `key`, or None (none stored, or an unreadable file: then it is evaluated again)."""
+    path = Path(cache_dir) / f"{key}.json"
+    try:
+        d = json.loads(path.read_text())
+        return EvalResult(d["plan_keys"], d["seeds"], np.array(d["done"], bool).reshape(len(d["seeds"]), -1),
+                          np.array(d["returns"], float), np.array(d["lengths"], int))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def store_result(cache_dir: str | Path, key: str, result: EvalResult) -> Path:
+    """Writes `result` under `key` atomically (a temp file renamed into place)."""
+    cache_dir = Path(cache_dir)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    blob = json.dumps({"plan_keys": result.plan_keys, "seeds": result.seeds, "done": result.done.tolist(),
+                       "returns": result.returns.tolist(), "lengths": result.lengths.tolist()})
+    fd, tmp = tempfile.mkstemp(prefix=f".{key}.", dir=cache_dir)
+    with os.fdopen(fd, "w") as f:
+        f.write(blob)
+    os.replace(tmp, cache_dir / f"{key}.json")
+    return cache_dir / f"{key}.json"
