@@ -99,7 +99,9 @@ class PrimitiveContextEncoder(nn.Module):
         hp = self.plan_attn(plan, src_key_padding_mask=plan_pad.expand(B, -1))               # (B, S, d)
         demo = self.demo_embed(torch.cat([demo_static, demo_reward[:, None]], dim=-1)) + self.demo_pe   # (K, d)
         hd = self.demo_attn(demo[None])                                                       # (1, K, d)
-        return self.norm(self.fuse(hp, hd.expand(B, -1, -1)))
+        # every query attends over the same demo tokens: as one batch of B*S queries, the demo's keys and
+        # values are projected once rather than once per sample (the same numbers)
+        return self.norm(self.fuse(hp.reshape(1, B * S, -1), hd).reshape(B, S, -1))
 
 
 class TCAPolicy(nn.Module):
