@@ -95,11 +95,15 @@ class DPASource:
         def score(r):
             # a demo toward another target is a different motion: the target decides first, then the object
             chained = after is not None and (r["session"], r["seed"]) == (after["session"], after["seed"])
-            # an object never demonstrated (unseen): the demo of the most similar one, by shape, then size
+            # an object never demonstrated (unseen): the demo of the one closest in the two sizes a top grasp
+            # meets, the span the fingers close across and the height they close at, whatever its shape is
+            # called (the strawberry is grasped like the peach, not like the pear, twice as long)
             alike = 0.0
             if obj in CATALOGUE and r["object"] in CATALOGUE:
                 a, b = CATALOGUE[obj], CATALOGUE[r["object"]]
-                alike = 0.5 * (a.shape == b.shape) - 20 * abs(a.half_height - b.half_height)
+                alike = -20 * (abs(a.grasp_width - b.grasp_width) + abs(a.half_height - b.half_height))
+            elif obj in CATALOGUE:
+                alike = -5.0   # a fixture's demo (the kettle's handle) only when no catalogue object has one
             return (10 * (r["target"] == step.target) + 3 * chained + 2 * (r["object"] == obj) + alike
                     + 0.5 * (kind is not None and r["object"] in CATALOGUE and CATALOGUE[r["object"]].kind == kind))
         best = max(score(r) for r in cands)
