@@ -124,9 +124,12 @@ def main(argv: list[str] | None = None) -> dict:
     return out
 
 
-ERROR_KINDS = (("schema", r"^schema:"), ("unknown name", r"unknown (object|target|PA|step)|not in the scene"),
-               ("unreachable", r"cannot reach|outside the workspace"), ("order", r" before |still hold|both arms"),
-               ("duration", r"t_max"), ("reward", r"reward term|no reward term"))
+# what the validator rejected, first match wins: hallucinated names are the paper's "hallucination"
+ERROR_KINDS = (("schema", r"^schema:"), ("reward", r"^(no )?reward term"),
+               ("unknown name", r"unknown (object|target|PA|step)"),
+               ("wrong object or target", r"only the drawer can be pulled|needs a target"),
+               ("unreachable", r"cannot reach"), ("order", r" before |still hold|holding|both arms claim"),
+               ("duration", r"t_max"), ("duplicate id", r"more than once"))
 
 
 def error_kind(message: str) -> str:

@@ -229,9 +229,10 @@ def _smollm2_or_skip():
 
 
 def test_llamacpp_smollm2_end_to_end_replies_in_the_schema_and_is_cached(rag, tmp_path):
-    """SmolLM2-135M under the schema's grammar: every reply parses as a PlannerReply (the grammar holds even when
-    the plan is nonsense) unless it was cut at the reply token limit; the plan is either valid or rejected with
-    the validator's errors, never returned invalid; a rerun is served from the cache without running the model."""
+    """SmolLM2-135M under the schema's grammar: every reply has the schema's structure (the grammar holds even when
+    the plan is nonsense), short of numeric bounds and of a reply cut at the token limit; the plan is either valid
+    or rejected with the validator's errors, never returned invalid; a rerun is served from the cache without
+    running the model."""
     from maptca.planner.validate import parse_reply
 
     _smollm2_or_skip()
@@ -252,8 +253,11 @@ def test_llamacpp_smollm2_end_to_end_replies_in_the_schema_and_is_cached(rag, tm
         assert backend.calls == len(attempts) >= 1
         for a in attempts:
             reply, schema_errors = parse_reply(a["raw"])
-            # a tiny model may fill a bounded string or list to the end: only a reply cut short fails the schema
-            assert reply is not None or "EOF while parsing" in schema_errors[0], schema_errors
+            if reply is None and "EOF while parsing" not in schema_errors[0]:
+                # the grammar fixes keys, types and enums, not numeric bounds, which the schema layer checks
+                assert set(json.loads(a["raw"])) <= set(PlannerReply.model_fields), a["raw"][:200]
+                assert all("less than" in e or "greater than" in e for e in schema_errors), schema_errors
+            # (a reply cut at the token limit, a tiny model filling a bounded list, is invalid JSON: rejected)
         again = Backend(cfg)
         try:
             plan(req, again, reach, max_attempts=2)
