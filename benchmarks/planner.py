@@ -59,7 +59,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--quick", action="store_true", help="2 scenes per partition (< 60 s with a DPA on disk)")
     ap.add_argument("--dpa", default="datasets/maptca/dpa")
     ap.add_argument("--scenes", type=int, default=None, help="randomised scenes per partition (default 10)")
-    ap.add_argument("--llm-scenes", type=int, default=2, help="scenes per partition for the llamacpp backend")
+    ap.add_argument("--llm-scenes", type=int, default=1,
+                    help="scenes per partition for the llamacpp backend (each reply takes minutes on 2 cores)")
     args = ap.parse_args(argv)
     n_scenes = args.scenes or (2 if args.quick else 10)
     t0 = time.perf_counter()
