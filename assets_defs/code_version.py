@@ -6,10 +6,11 @@ its materializations stale and ``pipelines.run_main`` recomputes it.
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 from collections.abc import Iterable
 from pathlib import Path
+
+from maptca.io_utils import files_digest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 HASH_CHARS = 12
@@ -46,7 +47,4 @@ def code_version_of(*modules: str, extra_files: Iterable[str | Path] = ()) -> st
             raise ValueError(f"extra file pattern {str(pattern)!r} matches no file under {REPO_ROOT}")
         for path in matches:
             files[f"file:{path.relative_to(REPO_ROOT).as_posix()}"] = path
-    digest = hashlib.sha256()
-    for name in sorted(files):
-        digest.update(name.encode() + b"\0" + files[name].read_bytes() + b"\0")
-    return digest.hexdigest()[:HASH_CHARS]
+    return files_digest(files)[:HASH_CHARS]

@@ -86,29 +86,20 @@ def main(argv: list[str] | None = None) -> dict:
     demo_success: dict[str, float] = {}
     for cfg in backends:
         backend, ok, total = Backend(cfg), 0, 0
+        wins = demos = 0
         try:
-            for partition in VARIANTS:
-                task, objects = variant(partition)
-                env = BimanualEnv(EnvConfig(task=task, objects=objects))
-                wins = demos = 0
-                for seed in range(n_scenes):
-                    env.reset(seed=seed)
-                    req = build_request(TASKS[task].request, env.scene_descriptor(), index, embedder)
-                    total += 1
-                    try:
-                        result = plan(req, backend, Reachability(env.model), max_attempts=1)
-                    except PlanningError:
-                        continue
-                    ok += 1
-                    if cfg.name == "composer":
-                        wins += int(reward_along_execution(task, objects, result.reply, seed=seed)["success"])
-                        demos += int(synthesize(task, objects, result.reply, source, seed=seed).success)
-                if cfg.name == "composer":
+            for partition, task, objects, seed, result, _ in first_replies(backend, index, embedder, n_scenes):
+                total += 1
+                ok += result is not None
+                if cfg.name == "composer" and result is not None:
+                    wins += int(reward_along_execution(task, objects, result.reply, seed=seed)["success"])
+                    demos += int(synthesize(task, objects, result.reply, source, seed=seed).success)
+                if cfg.name == "composer" and seed == n_scenes - 1:   # the partition's last scene
                     execution[partition] = round(wins / n_scenes, 3)
                     demo_success[partition] = round(demos / n_scenes, 3)
+                    wins = demos = 0
                     print(f"[planner] {partition}: plan execution {execution[partition]}, "
                           f"demo_success {demo_success[partition]}", flush=True)
-                env.close()
             valid[cfg.name] = round(ok / total, 4)
         except BackendError as e:
             valid[cfg.name] = f"not run: {e}"
@@ -137,6 +128,26 @@ def error_kind(message: str) -> str:
     return next((kind for kind, pattern in ERROR_KINDS if re.search(pattern, message)), "other")
 
 
+def first_replies(backend: Backend, index, embedder, scenes: int, use_context: bool = True):
+    """Per partition and randomised scene (seeds 0..scenes-1): (partition, task, objects, seed, the validated
+    plan or None, the validator's errors), the backend's first reply only (no repair loop)."""
+    for partition in VARIANTS:
+        task, objects = variant(partition)
+        env = BimanualEnv(EnvConfig(task=task, objects=objects))
+        try:
+            for seed in range(scenes):
+                env.reset(seed=seed)
+                req = build_request(TASKS[task].request, env.scene_descriptor(), index, embedder,
+                                    use_context=use_context)
+                try:
+                    result, errors = plan(req, backend, Reachability(env.model), max_attempts=1), []
+                except PlanningError as e:
+                    result, errors = None, e.attempts[-1]["errors"]
+                yield partition, task, objects, seed, result, errors
+        finally:
+            env.close()
+
+
 def _local_llm(index, embedder, scenes: int, valid: dict) -> dict:
     """plan_valid_rate of the llamacpp backend with and without the retrieved context (into `valid`); the
     validator's errors by kind per mode. Nothing when the extra or the model is not installed."""
@@ -154,26 +165,15 @@ def _local_llm(index, embedder, scenes: int, valid: dict) -> dict:
         name = "llamacpp" if use_context else "llamacpp_no_context"
         ok = total = 0
         kinds: dict[str, int] = {}
-        for partition in VARIANTS:
-            task, objects = variant(partition)
-            env = BimanualEnv(EnvConfig(task=task, objects=objects))
-            for seed in range(scenes):
-                env.reset(seed=seed)
-                req = build_request(TASKS[task].request, env.scene_descriptor(), index, embedder,
-                                    use_context=use_context)
-                total += 1
-                t = time.perf_counter()
-                try:
-                    plan(req, backend, Reachability(env.model), max_attempts=1)
-                    ok += 1
-                    errs = []
-                except PlanningError as e:
-                    errs = e.attempts[-1]["errors"]
-                for k in {error_kind(m) for m in errs}:
-                    kinds[k] = kinds.get(k, 0) + 1
-                print(f"[planner] {name} {partition} seed {seed}: {'valid' if not errs else errs[:2]} "
-                      f"({time.perf_counter() - t:.1f} s)", flush=True)
-            env.close()
+        t = time.perf_counter()
+        for partition, _, _, seed, result, errs in first_replies(backend, index, embedder, scenes, use_context):
+            total += 1
+            ok += result is not None
+            for k in {error_kind(m) for m in errs}:
+                kinds[k] = kinds.get(k, 0) + 1
+            print(f"[planner] {name} {partition} seed {seed}: {'valid' if not errs else errs[:2]} "
+                  f"({time.perf_counter() - t:.1f} s)", flush=True)
+            t = time.perf_counter()
         valid[name] = round(ok / total, 4)
         errors[name] = dict(sorted(kinds.items()))   # replies with at least one error of each kind
         print(f"[planner] {name}: plan_valid_rate {valid[name]}, rejected replies by error kind {errors[name]}",

@@ -1,7 +1,8 @@
-"""Atomic writes: an artifact folder is replaced whole or not at all."""
+"""Atomic writes: an artifact folder (or a small file) is replaced whole or not at all."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import tempfile
@@ -58,3 +59,27 @@ def remove_leftovers(final: str | Path) -> list[Path]:
         shutil.rmtree(p, ignore_errors=True)
         removed.append(p)
     return removed
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Writes `text` to `path` through a temp file in the same folder renamed into place: a reader sees the old
+    file or the new one, never half of it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def files_digest(files: dict[str, Path]) -> str:
+    """sha256 (hex) of named files: each name and its bytes, in name order (names make it checkout-independent)."""
+    digest = hashlib.sha256()
+    for name in sorted(files):
+        digest.update(name.encode() + b"\0" + files[name].read_bytes() + b"\0")
+    return digest.hexdigest()

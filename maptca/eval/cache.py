@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import asdict
 from functools import lru_cache
@@ -21,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from maptca.eval.rollout import EvalResult
+from maptca.io_utils import atomic_write_text, files_digest
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.scene import models_dir
@@ -31,11 +30,12 @@ PACKAGE_ROOT = Path(__file__).resolve().parents[1]
 @lru_cache(maxsize=1)
 def source_digest() -> str:
     """sha256 of every source file of ``maptca`` and every robot model file (names and contents)."""
-    digest = hashlib.sha256()
-    for root, pattern in ((PACKAGE_ROOT, "**/*.py"), (models_dir(), "**/*")):
-        for path in sorted(p for p in root.glob(pattern) if p.is_file() and "__pycache__" not in p.parts):
-            digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
-    return digest.hexdigest()
+    files = {}
+    for label, root, pattern in (("maptca", PACKAGE_ROOT, "**/*.py"), ("robot_models", models_dir(), "**/*")):
+        for path in root.glob(pattern):
+            if path.is_file() and "__pycache__" not in path.parts:
+                files[f"{label}/{path.relative_to(root).as_posix()}"] = path
+    return files_digest(files)
 
 
 def policy_digest(policy: TCAPolicy) -> str:
@@ -65,14 +65,8 @@ def load_result(cache_dir: str | Path, key: str) -> EvalResult | None:
         return None
 
 
-def store_result(cache_dir: str | Path, key: str, result: EvalResult) -> Path:
-    """Writes `result` under `key` atomically (a temp file renamed into place)."""
-    cache_dir = Path(cache_dir)
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    blob = json.dumps({"plan_keys": result.plan_keys, "seeds": result.seeds, "done": result.done.tolist(),
-                       "returns": result.returns.tolist(), "lengths": result.lengths.tolist()})
-    fd, tmp = tempfile.mkstemp(prefix=f".{key}.", dir=cache_dir)
-    with os.fdopen(fd, "w") as f:
-        f.write(blob)
-    os.replace(tmp, cache_dir / f"{key}.json")
-    return cache_dir / f"{key}.json"
+def store_result(cache_dir: str | Path, key: str, result: EvalResult) -> None:
+    """Writes `result` under `key` atomically."""
+    atomic_write_text(Path(cache_dir) / f"{key}.json", json.dumps({
+        "plan_keys": result.plan_keys, "seeds": result.seeds, "done": result.done.tolist(),
+        "returns": result.returns.tolist(), "lengths": result.lengths.tolist()}))

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import requests
 
+from maptca.io_utils import atomic_write_text
 from maptca.planner.composer import Composer
 from maptca.planner.request import PlanRequest
 from maptca.planner.schema import reply_schema
@@ -102,25 +103,32 @@ class Backend:
             return Composer().plan(req).model_dump_json(), {"backend": "composer", "cached": False}
         schema = reply_schema()
         messages = req.messages(schema, errors)
-        key = self._cache_key(messages, schema)
+        model_file = self._model_file() if self.config.name == "llamacpp" else None
+        key = self._cache_key(messages, schema, model_file)
         cached = self._cache_get(key)
         if cached is not None:
             self.cache_hits += 1
             return cached, {"backend": self.label, "cached": True, "messages": messages, "cache_key": key}
-        text = self._local(messages, schema) if self.config.name == "llamacpp" else \
-            self._post_with_retries(messages, schema)
+        text = self._local(model_file, messages, schema) if model_file else self._post_with_retries(messages, schema)
         self._cache_put(key, text)
         return text, {"backend": self.label, "cached": False, "messages": messages, "cache_key": key}
 
     # --- in process ------------------------------------------------------------------------------------------
-    def _local(self, messages: list[dict], schema: dict) -> str:
-        from maptca.planner.llamacpp import LlamaCppUnavailable, chat_json, resolve_model
+    def _model_file(self) -> Path:
+        from maptca.planner.llamacpp import LlamaCppUnavailable, resolve_model
+
+        try:
+            return resolve_model(self.config.model)
+        except LlamaCppUnavailable as e:
+            raise BackendError(f"planner backend 'llamacpp': {e}") from None
+
+    def _local(self, model_file: Path, messages: list[dict], schema: dict) -> str:
+        from maptca.planner.llamacpp import LlamaCppUnavailable, chat_json
 
         c = self.config
+        self.calls += 1
         try:
-            path = resolve_model(c.model)
-            self.calls += 1
-            return chat_json(path, messages, schema, c.temperature, c.seed)
+            return chat_json(model_file, messages, schema, c.temperature, c.seed)
         except LlamaCppUnavailable as e:
             raise BackendError(f"planner backend 'llamacpp': {e}") from None
 
@@ -170,17 +178,10 @@ class Backend:
         return content
 
     # --- cache -----------------------------------------------------------------------------------------------
-    def _cache_key(self, messages: list[dict], schema: dict) -> str:
+    def _cache_key(self, messages: list[dict], schema: dict, model_file: Path | None = None) -> str:
         c = self.config
-        model = c.model
-        if c.name == "llamacpp":
-            # the file, not just its name: another GGUF under the same path is another model
-            from maptca.planner.llamacpp import LlamaCppUnavailable, resolve_model
-            try:
-                path = resolve_model(c.model)
-                model = f"{path.resolve()}:{path.stat().st_size}"
-            except LlamaCppUnavailable:
-                model = c.model
+        # an in-process model is its file, not just its name: another GGUF under the same path is another model
+        model = f"{model_file.resolve()}:{model_file.stat().st_size}" if model_file else c.model
         blob = json.dumps({"backend": c.name, "base_url": c.base_url, "model": model, "messages": messages,
                            "schema": schema, "temperature": c.temperature, "seed": c.seed}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()
@@ -198,10 +199,7 @@ class Backend:
         p = self._cache_path(key)
         if p is None:
             return
-        p.parent.mkdir(parents=True, exist_ok=True)
-        tmp = p.with_suffix(f".tmp-{os.getpid()}")
-        tmp.write_text(json.dumps({"backend": self.label, "reply": text}))
-        os.replace(tmp, p)
+        atomic_write_text(p, json.dumps({"backend": self.label, "reply": text}))
 
 
 class _BadResponse(Exception):
