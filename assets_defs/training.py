@@ -82,7 +82,7 @@ class DAPPOCheckpointConfig(_TrainingConfig):
     num_envs: int = Field(default=8, ge=1, description="parallel envs (the paper: 500 on a GPU)")
     num_workers: int = Field(default=2, ge=0, description="env processes, this one included")
     rollout_steps: int = Field(default=0, ge=0, description="steps per env per iteration; 0: the episode horizon")
-    lr: float = Field(default=3e-5, gt=0)
+    lr: float = Field(default=1e-5, gt=0)
     update_epochs: int = Field(default=2, ge=1)
     minibatch_size: int = Field(default=512, ge=1)
     demo_lambda: float = Field(default=1.0, ge=0, description="lambda of eq. (5)")

@@ -167,7 +167,7 @@ def main(argv: list[str] | None = None) -> dict:
             reply, root = _build(tmp, embedder)
             source = "built"
         horizon = demo_horizon(root, HORIZON_FACTOR)
-        episodes = load_lh_demo(root, task, horizon, [s.arm for s in reply.steps])
+        episodes = load_lh_demo(root, task, horizon, reply.steps)
         torch.manual_seed(0)
         policy = build_policy(episodes, reply, embed_plan(reply, objects, embedder), SIZES)
         S, W = policy.config.max_plan_steps, policy.config.window

@@ -286,3 +286,32 @@ def test_pose_action_then_command_reproduces_the_deltas():
     here = pose_action(np.array([[[*layer.pos[a], *layer.quat[a]] for a in ARMS]]), np.zeros((1, 2)))
     np.testing.assert_allclose(command_from_action(here[0].astype(np.float64), layer), 0.0, atol=1e-5)
     env.close()
+
+
+def test_relabel_goals_aims_lift_and_move_frames_at_the_steps_end_and_keeps_the_rest():
+    from types import SimpleNamespace
+
+    from maptca.train.demos import relabel_goals
+
+    steps = [SimpleNamespace(arm="left", pa=p) for p in ("grasp", "lift", "move", "release")] + \
+            [SimpleNamespace(arm="right", pa=p) for p in ("grasp", "move")]
+    # left: grasp on frames 0-1, lift 2-3, move 4-6, release 7, done 8; right: grasp 0-2, waits 3-4, move 5-8
+    left = [0, 0, 1, 1, 2, 2, 2, 3, None]
+    right = [4, 4, 4, None, None, 5, 5, 5, 5]
+    T = len(left)
+    progress = np.zeros((T, len(steps), 3))
+    for t in range(T):
+        for row in (left[t], right[t]):
+            if row is not None:
+                progress[t, row, 1] = 1.0
+    action = np.arange(T * ACTION_DIM, dtype=np.float32).reshape(T, ACTION_DIM)
+    out = relabel_goals(action, progress, steps)
+    pose_l, pose_r = slice(0, PER_ARM - 1), slice(PER_ARM, 2 * PER_ARM - 1)
+    expected_left = [0, 1, 3, 3, 6, 6, 6, 7, 8]     # lift frames -> frame 3's target, move frames -> frame 6's
+    expected_right = [0, 1, 2, 3, 4, 8, 8, 8, 8]
+    for t in range(T):
+        np.testing.assert_array_equal(out[t, pose_l], action[expected_left[t], pose_l])
+        np.testing.assert_array_equal(out[t, pose_r], action[expected_right[t], pose_r])
+    # closures are never relabelled, and nothing changes without goal PAs
+    np.testing.assert_array_equal(out[:, [PER_ARM - 1, 2 * PER_ARM - 1]], action[:, [PER_ARM - 1, 2 * PER_ARM - 1]])
+    np.testing.assert_array_equal(relabel_goals(action, progress, steps, goal_pas=()), action)

@@ -33,11 +33,22 @@ QVEL_SCALE = 0.1   # joint velocities are an order of magnitude larger than posi
 CLOCK_SCALE = 100.0   # steps: a phase clock of 1.0 is 4 s into a plan step
 
 
+def arm_rows(step_arms: Sequence[str]) -> dict[str, list[int]]:
+    """Per arm, the plan rows of its steps, in plan order."""
+    return {arm: [i for i, a in enumerate(step_arms) if a == arm] for arm in ARMS}
+
+
+def active_row(progress: np.ndarray, rows: Sequence[int]) -> int | None:
+    """The arm's active plan row in one frame's progress (S, 3): the first of `rows` flagged active, or None (the
+    arm is waiting on the other arm or has finished)."""
+    return next((i for i in rows if progress[i, 1] > 0.5), None)
+
+
 class PhaseClock:
     """Per arm, the steps since its active plan step changed; fed one progress array (S, 3) per frame, in order."""
 
     def __init__(self, step_arms: Sequence[str]):
-        self.rows = {arm: [i for i, a in enumerate(step_arms) if a == arm] for arm in ARMS}
+        self.rows = arm_rows(step_arms)
         self.reset()
 
     def reset(self) -> None:
@@ -47,7 +58,7 @@ class PhaseClock:
     def update(self, progress: np.ndarray) -> np.ndarray:
         out = np.zeros(len(ARMS), np.float32)
         for k, arm in enumerate(ARMS):
-            idx = next((i for i in self.rows[arm] if progress[i, 1] > 0.5), None)
+            idx = active_row(progress, self.rows[arm])
             if idx is not None and idx != self.active[arm]:
                 self.active[arm], self.since[arm] = idx, 0
             else:

@@ -45,7 +45,8 @@ class DAPPOConfig:
     clip: float = 0.2
     update_epochs: int = 2
     minibatch_size: int = 512
-    lr: float = 3e-5
+    lr: float = 1e-5                # at 3e-5 the first actor step (Adam's, about lr per weight) moved the
+                                    # policy 3-4x past target_kl and lost a fifth of BC's success (README)
     vf_coef: float = 0.5
     ent_coef: float = 0.0
     max_grad_norm: float = 0.5

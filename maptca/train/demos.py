@@ -3,6 +3,7 @@ demo tokens, VA normalisation) built from them."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,8 +13,9 @@ import torch
 from maptca.data.dpa import load_lerobot
 from maptca.data.features import ACTION_TASK_SPACE, OBS_ENV_STATE, OBS_STATE
 from maptca.planner.lh_demo_io import PLAN_PROGRESS, REWARD_NOW, TARGET_POSE
-from maptca.policy.action import pose_action
-from maptca.policy.features import VAFeatures, demo_tokens, pad_progress, windows
+from maptca.policy.action import PER_ARM, pose_action
+from maptca.policy.features import VAFeatures, active_row, arm_rows, demo_tokens, pad_progress, windows
+from maptca.sim.robot import ARMS
 from maptca.policy.tca import VA_STD_FLOOR
 
 
@@ -45,10 +47,40 @@ class Samples:
         return Samples(*(t.to(device) for t in (self.va, self.progress, self.r_now, self.action)))
 
 
-def load_lh_demo(root: str | Path, task: str, horizon: int, step_arms: list[str], robot_state: bool = False
-                 ) -> list[DemoEpisode]:
+# Plan steps whose demo frames are labelled with the target pose the step ends at, not the layer's target of that
+# frame: a lift or a move is a place to reach, and its path through free space does not matter. The frame's own
+# target sits about a centimetre ahead of the hand, so a cloned policy that is slightly off learns "target =
+# about here" and stops short (of the bowl: the move then fails); aiming at the step's end keeps it going. A
+# grasp or a release keeps its path (the approach from above, the lowering before the hand opens). Measured on
+# the default preset's BC (README): average PA success lh1 0.43 -> 0.58, lh4 0.25 -> 0.42.
+GOAL_PAS = ("lift", "move")
+
+
+def relabel_goals(action: np.ndarray, progress: np.ndarray, steps: Sequence, goal_pas: Sequence[str] = GOAL_PAS
+                  ) -> np.ndarray:
+    """One episode's actions (T, 20) with, per arm, the target pose (not the closure) of every frame on which one
+    of its `goal_pas` steps is active replaced by the target of that step's last active frame. `progress`
+    (T, S, 3) says which step is active (`active_row`); `steps`: the plan steps (`.arm`, `.pa`)."""
+    out = action.copy()
+    rows = arm_rows([s.arm for s in steps])
+    for k, arm in enumerate(ARMS):
+        pose = slice(k * PER_ARM, k * PER_ARM + PER_ARM - 1)
+        active = [active_row(p, rows[arm]) for p in progress]
+        t = 0
+        while t < len(active):
+            end = t
+            while end + 1 < len(active) and active[end + 1] == active[t]:
+                end += 1
+            if active[t] is not None and steps[active[t]].pa in goal_pas:
+                out[t:end + 1, pose] = action[end, pose]
+            t = end + 1
+    return out
+
+
+def load_lh_demo(root: str | Path, task: str, horizon: int, steps: Sequence, robot_state: bool = False,
+                 goal_pas: Sequence[str] = GOAL_PAS) -> list[DemoEpisode]:
     """Every episode of the LH_demo dataset at `root`, featurised for the policy (VA time scale `horizon`;
-    `step_arms`: the arm of each plan step)."""
+    `steps`: the plan's steps, `PlanStep`s; actions relabelled by `relabel_goals` with `goal_pas`)."""
     data = load_lerobot(root).hf_dataset.with_format("numpy")
     ep = np.asarray(data["episode_index"]).reshape(-1)
     state, env_state = np.stack(data[OBS_STATE]), np.stack(data[OBS_ENV_STATE])
@@ -56,13 +88,15 @@ def load_lh_demo(root: str | Path, task: str, horizon: int, step_arms: list[str]
     command, target = np.stack(data[ACTION_TASK_SPACE]), np.stack(data[TARGET_POSE]).reshape(-1, 2, 7)
     action = pose_action(target, command[:, [6, 13]])
     va = VAFeatures(task, env_state.shape[1] // 7, horizon, robot_state)
+    step_arms = [s.arm for s in steps]
     out = []
     for e in np.unique(ep):
         rows = np.flatnonzero(ep == e)
         prog = progress[rows].reshape(len(rows), -1, 3)
         out.append(DemoEpisode(va=va.frames(state[rows], env_state[rows], prog, step_arms),
                                progress=prog, r_now=r_now[rows],
-                               action=action[rows], noise_mask=va.physical_mask()))
+                               action=relabel_goals(action[rows], prog, steps, goal_pas),
+                               noise_mask=va.physical_mask()))
     if not out:
         raise ValueError(f"LH_demo dataset at {root} has no episodes")
     return out

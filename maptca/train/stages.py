@@ -101,7 +101,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
                  on_epoch_end=None, run_name: str = "bc_checkpoint") -> dict:
     """BC on LH_demo: writes policy.pt, metrics.json and curves.png to `out_dir` atomically; returns the summary.
     `run_name`: the MLflow run's name, before ``/<partition>``."""
-    episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, [s.arm for s in data.reply.steps])
+    episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, data.reply.steps)
     policy = build_policy(episodes, data.reply, embed_plan(data.reply, data.objects, embedder), sizes)
     train_eps, val_eps = split_episodes(episodes, val_fraction, config.seed)
     S, W = policy.config.max_plan_steps, policy.config.window
@@ -142,7 +142,7 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
     if meta.get("horizon") != data.horizon:
         raise ValueError(f"the BC policy in {bc_dir} was trained for horizon {meta.get('horizon')}, this run uses "
                          f"{data.horizon}: rematerialize bc_checkpoint")
-    episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, [s.arm for s in data.reply.steps])
+    episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, data.reply.steps)
     S, W = policy.config.max_plan_steps, policy.config.window
     demos = to_samples(episodes, W, S)
     bc_bytes = (bc_dir / POLICY_FILE).read_bytes()
