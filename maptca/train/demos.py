@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import groupby
 from pathlib import Path
 
 import numpy as np
@@ -15,8 +16,8 @@ from maptca.data.features import ACTION_TASK_SPACE, OBS_ENV_STATE, OBS_STATE
 from maptca.planner.lh_demo_io import PLAN_PROGRESS, REWARD_NOW, TARGET_POSE
 from maptca.policy.action import PER_ARM, pose_action
 from maptca.policy.features import VAFeatures, active_row, arm_rows, demo_tokens, pad_progress, windows
-from maptca.sim.robot import ARMS
 from maptca.policy.tca import VA_STD_FLOOR
+from maptca.sim.robot import ARMS
 
 
 @dataclass
@@ -65,15 +66,12 @@ def relabel_goals(action: np.ndarray, progress: np.ndarray, steps: Sequence, goa
     rows = arm_rows([s.arm for s in steps])
     for k, arm in enumerate(ARMS):
         pose = slice(k * PER_ARM, k * PER_ARM + PER_ARM - 1)
-        active = [active_row(p, rows[arm]) for p in progress]
-        t = 0
-        while t < len(active):
-            end = t
-            while end + 1 < len(active) and active[end + 1] == active[t]:
-                end += 1
-            if active[t] is not None and steps[active[t]].pa in goal_pas:
-                out[t:end + 1, pose] = action[end, pose]
-            t = end + 1
+        start = 0
+        for row, run in groupby(active_row(p, rows[arm]) for p in progress):   # runs of one active step
+            end = start + len(list(run))
+            if row is not None and steps[row].pa in goal_pas:
+                out[start:end, pose] = action[end - 1, pose]
+            start = end
     return out
 
 
