@@ -90,6 +90,8 @@ class DAPPOCheckpointConfig(_TrainingConfig):
     reward_scale: float = Field(default=0.1, gt=0)
     critic_warmup: int = Field(default=1, ge=0, description="first iterations that train only the critic head")
     target_kl: float = Field(default=0.02, ge=0, description="update epochs stop past this approximate KL (0: off)")
+    explore_std_scale: float = Field(default=0.3, gt=0, description="BC's action std is multiplied by this at the "
+                                     "start of DA-PPO (the rollouts' exploration)")
 
 
 def checkpoint_eval(config: _TrainingConfig, storage: Storage):
@@ -118,7 +120,8 @@ def ppo_settings(config: DAPPOCheckpointConfig):
                        rollout_steps=config.rollout_steps, lr=config.lr, update_epochs=config.update_epochs,
                        minibatch_size=config.minibatch_size, demo_lambda=config.demo_lambda,
                        demo_decay=config.demo_decay, reward_scale=config.reward_scale,
-                       critic_warmup=config.critic_warmup, target_kl=config.target_kl, seed=config.seed,
+                       critic_warmup=config.critic_warmup, target_kl=config.target_kl,
+                       explore_std_scale=config.explore_std_scale, seed=config.seed,
                        device=config.device, threads=config.threads)
 
 

@@ -315,3 +315,24 @@ def test_relabel_goals_aims_lift_and_move_frames_at_the_steps_end_and_keeps_the_
     # closures are never relabelled, and nothing changes without goal PAs
     np.testing.assert_array_equal(out[:, [PER_ARM - 1, 2 * PER_ARM - 1]], action[:, [PER_ARM - 1, 2 * PER_ARM - 1]])
     np.testing.assert_array_equal(relabel_goals(action, progress, steps, goal_pas=()), action)
+
+
+def test_relabel_goals_aims_release_frames_at_the_next_pause_of_the_target():
+    from types import SimpleNamespace
+
+    from maptca.train.demos import relabel_goals
+
+    steps = [SimpleNamespace(arm="left", pa="release"), SimpleNamespace(arm="right", pa="hold")]
+    # the demo's release: a pause above the bowl, lowering, a pause while the hand opens, rising
+    z = np.array([0.90, 0.90, 0.85, 0.80, 0.80, 0.85])
+    T = len(z)
+    progress = np.zeros((T, 2, 3))
+    progress[:, :, 1] = 1.0
+    action = np.zeros((T, ACTION_DIM), np.float32)
+    action[:, 2] = action[:, PER_ARM + 2] = z
+    action[:, PER_ARM - 1] = np.linspace(1, 0, T)          # the closure opens
+    out = relabel_goals(action, progress, steps)
+    np.testing.assert_allclose(out[:, 2], z[[0, 3, 3, 3, 5, 5]])   # lowering frames aim at the bottom pause
+    np.testing.assert_array_equal(out[:, PER_ARM - 1], action[:, PER_ARM - 1])   # closure kept
+    np.testing.assert_array_equal(out[:, PER_ARM:], action[:, PER_ARM:])        # a hold keeps its path
+    np.testing.assert_array_equal(relabel_goals(action, progress, steps, pause_pas=()), action)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 from types import SimpleNamespace
 
 import numpy as np
@@ -174,7 +175,9 @@ def test_one_dappo_iteration_changes_the_weights(lh1, tmp_path):
 
 def test_critic_warmup_iteration_trains_the_critic_only(lh1, dappo_runs):
     before, first, last = lh1.policy.state_dict(), dappo_runs.after_first, dappo_runs.full.state_dict()
-    warm = _changed(before, first)
+    # the exploration std starts at BC's times explore_std_scale, and the warm-up leaves it there
+    torch.testing.assert_close(first["log_std"], before["log_std"] + math.log(PPO.explore_std_scale))
+    warm = [k for k in _changed(before, first) if k != "log_std"]
     assert all(k.startswith(CRITIC) for k in warm) and any(k.startswith("lh.critic.") for k in warm), \
         [k for k in warm if not k.startswith(CRITIC)]
     full = _changed(first, last)

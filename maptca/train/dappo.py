@@ -12,6 +12,7 @@ LH episode per env) from each of `num_envs` envs.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -58,6 +59,10 @@ class DAPPOConfig:
     critic_warmup: int = 1          # first iterations update only the critic head: BC leaves it untrained, and
                                     # advantages (and L_E's encoder gradients) from a random critic would push
                                     # the cloned policy anywhere
+    explore_std_scale: float = 0.3  # the BC policy's std (its residuals on the demos) is multiplied by this at
+                                    # the start: at BC's std the sampled rollouts dropped lh1's PA success from
+                                    # 0.48 (the mean) to 0.17, at 0.3x they kept 0.45 (README), so the policy
+                                    # gradient sees the behaviour it is improving
     seed: int = 0
     device: str = "cpu"
     threads: int = 1                # torch threads of the update (the rollout uses 1: workers own the other cores)
@@ -75,7 +80,7 @@ class DAPPOConfig:
         for name in ("gamma", "gae_lambda", "demo_decay"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"DAPPOConfig.{name} must be in [0, 1]; got {getattr(self, name)!r}")
-        for name in ("clip", "lr", "max_grad_norm", "reward_scale"):
+        for name in ("clip", "lr", "max_grad_norm", "reward_scale", "explore_std_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"DAPPOConfig.{name} must be > 0; got {getattr(self, name)!r}")
         for name in ("vf_coef", "ent_coef", "demo_lambda", "target_kl"):
@@ -252,6 +257,9 @@ def train_dappo(policy: TCAPolicy, env_spec: PolicyEnvSpec, demos: Samples, conf
         result.history, result.global_step = state["history"], state["global_step"]
         start = result.resumed_from_iteration = state["iteration"]
         log.info("DA-PPO resumes after iteration %d from %s", start, state_path)
+    else:   # a fresh start from the BC weights (a resumed state already holds the scaled std)
+        with torch.no_grad():
+            policy.log_std.add_(math.log(config.explore_std_scale))
     if start >= config.iterations:
         return result
     steps = config.rollout_steps or env_spec.horizon

@@ -57,10 +57,32 @@ class Samples:
 GOAL_PAS = ("lift", "move")
 
 
-def relabel_goals(action: np.ndarray, progress: np.ndarray, steps: Sequence, goal_pas: Sequence[str] = GOAL_PAS
-                  ) -> np.ndarray:
-    """One episode's actions (T, 20) with, per arm, the target pose (not the closure) of every frame on which one
-    of its `goal_pas` steps is active replaced by the target of that step's last active frame. `progress`
+# Plan steps whose frames are labelled with the target pose of the next frame at which the demo's target pauses
+# (a keyframe, as in keyframe-based imitation): a release lowers the object, pauses while the hand opens, and
+# rises. Its frame's own target leads the hand by a centimetre, and the cloned policy lowered about 2 cm too
+# little, opened half-way and dragged the object out of the bowl (README); aiming each frame at the pause where
+# the hand opens takes the object down to the bowl before it lets go.
+PAUSE_PAS = ("release",)
+PAUSE_TOL = 5e-4   # m per frame: a target that moves less than this is pausing
+
+
+def _next_pause(pos: np.ndarray) -> np.ndarray:
+    """For each frame of one step's target positions (n, 3), the index of the first frame at or after it where
+    the target pauses (moves less than PAUSE_TOL to the next frame); the step's last frame if it never does."""
+    n = len(pos)
+    pausing = np.append(np.linalg.norm(np.diff(pos, axis=0), axis=1) < PAUSE_TOL, True)
+    nxt, out = n - 1, np.empty(n, dtype=int)
+    for t in range(n - 1, -1, -1):
+        nxt = t if pausing[t] else nxt
+        out[t] = nxt
+    return out
+
+
+def relabel_goals(action: np.ndarray, progress: np.ndarray, steps: Sequence, goal_pas: Sequence[str] = GOAL_PAS,
+                  pause_pas: Sequence[str] = PAUSE_PAS) -> np.ndarray:
+    """One episode's actions (T, 20) with, per arm, the target pose (not the closure) relabelled on the frames of
+    its active steps: on a `goal_pas` step, every frame aims at the target of the step's last frame; on a
+    `pause_pas` step, at the target of the next frame where the target pauses (`_next_pause`). `progress`
     (T, S, 3) says which step is active (`active_row`); `steps`: the plan steps (`.arm`, `.pa`)."""
     out = action.copy()
     rows = arm_rows([s.arm for s in steps])
@@ -69,16 +91,19 @@ def relabel_goals(action: np.ndarray, progress: np.ndarray, steps: Sequence, goa
         start = 0
         for row, run in groupby(active_row(p, rows[arm]) for p in progress):   # runs of one active step
             end = start + len(list(run))
-            if row is not None and steps[row].pa in goal_pas:
+            pa = steps[row].pa if row is not None else None
+            if pa in goal_pas:
                 out[start:end, pose] = action[end - 1, pose]
+            elif pa in pause_pas:
+                out[start:end, pose] = action[start + _next_pause(action[start:end, pose.start:pose.start + 3]), pose]
             start = end
     return out
 
 
 def load_lh_demo(root: str | Path, task: str, horizon: int, steps: Sequence, robot_state: bool = False,
-                 goal_pas: Sequence[str] = GOAL_PAS) -> list[DemoEpisode]:
+                 goal_pas: Sequence[str] = GOAL_PAS, pause_pas: Sequence[str] = PAUSE_PAS) -> list[DemoEpisode]:
     """Every episode of the LH_demo dataset at `root`, featurised for the policy (VA time scale `horizon`;
-    `steps`: the plan's steps, `PlanStep`s; actions relabelled by `relabel_goals` with `goal_pas`)."""
+    `steps`: the plan's steps, `PlanStep`s; actions relabelled by `relabel_goals` with `goal_pas` and `pause_pas`)."""
     data = load_lerobot(root).hf_dataset.with_format("numpy")
     ep = np.asarray(data["episode_index"]).reshape(-1)
     state, env_state = np.stack(data[OBS_STATE]), np.stack(data[OBS_ENV_STATE])
@@ -93,7 +118,7 @@ def load_lh_demo(root: str | Path, task: str, horizon: int, steps: Sequence, rob
         prog = progress[rows].reshape(len(rows), -1, 3)
         out.append(DemoEpisode(va=va.frames(state[rows], env_state[rows], prog, step_arms),
                                progress=prog, r_now=r_now[rows],
-                               action=relabel_goals(action[rows], prog, steps, goal_pas),
+                               action=relabel_goals(action[rows], prog, steps, goal_pas, pause_pas),
                                noise_mask=va.physical_mask()))
     if not out:
         raise ValueError(f"LH_demo dataset at {root} has no episodes")
