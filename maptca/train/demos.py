@@ -52,8 +52,8 @@ class Samples:
 # frame: a lift or a move is a place to reach, and its path through free space does not matter. The frame's own
 # target sits about a centimetre ahead of the hand, so a cloned policy that is slightly off learns "target =
 # about here" and stops short (of the bowl: the move then fails); aiming at the step's end keeps it going. A
-# grasp or a release keeps its path (the approach from above, the lowering before the hand opens). Measured on
-# the default preset's BC (README): average PA success lh1 0.43 -> 0.58, lh4 0.25 -> 0.42.
+# grasp keeps its path (the approach from above; releases: PAUSE_PAS). Measured on the default preset's BC
+# (README): average PA success lh1 0.43 -> 0.58, lh4 0.25 -> 0.42.
 GOAL_PAS = ("lift", "move")
 
 
@@ -69,13 +69,8 @@ PAUSE_TOL = 5e-4   # m per frame: a target that moves less than this is pausing
 def _next_pause(pos: np.ndarray) -> np.ndarray:
     """For each frame of one step's target positions (n, 3), the index of the first frame at or after it where
     the target pauses (moves less than PAUSE_TOL to the next frame); the step's last frame if it never does."""
-    n = len(pos)
-    pausing = np.append(np.linalg.norm(np.diff(pos, axis=0), axis=1) < PAUSE_TOL, True)
-    nxt, out = n - 1, np.empty(n, dtype=int)
-    for t in range(n - 1, -1, -1):
-        nxt = t if pausing[t] else nxt
-        out[t] = nxt
-    return out
+    pauses = np.flatnonzero(np.append(np.linalg.norm(np.diff(pos, axis=0), axis=1) < PAUSE_TOL, True))
+    return pauses[np.searchsorted(pauses, np.arange(len(pos)))]   # the last frame always counts as a pause
 
 
 def relabel_goals(action: np.ndarray, progress: np.ndarray, steps: Sequence, goal_pas: Sequence[str] = GOAL_PAS,
