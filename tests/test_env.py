@@ -29,6 +29,20 @@ def test_same_seed_same_trajectory_and_different_seed_differs():
     assert env_a.delay in range(0, 4)
 
 
+def test_an_unstable_simulation_truncates_the_episode_without_reward_or_latched_steps():
+    env = BimanualEnv(EnvConfig(task="lh1", action_mode="task"), reward_fn=lambda e: (1.0, {"r": 1.0}))
+    env.reset(seed=0)
+    _, reward, term, trunc, info = env.step(np.zeros(14))
+    assert (reward, term, trunc) == (1.0, False, False) and "sim_unstable" not in info
+    env.pa_done[env.plan[0].key] = True          # a step done before the blow-up stays done, nothing more latches
+    env.data.qvel[-1] = np.nan                    # an object's velocity blows up: MuJoCo resets the state
+    _, reward, term, trunc, info = env.step(np.zeros(14))
+    assert info["sim_unstable"] and (reward, term, trunc) == (0.0, False, True)
+    assert info["pa_done"] == {s.key: s is env.plan[0] for s in env.plan} and info["pa_success"] == {}
+    env.reset(seed=0)                             # a new episode starts stable
+    assert not env.sim_unstable() and "sim_unstable" not in env.step(np.zeros(14))[4]
+
+
 def test_randomisation_moves_objects_and_scales_friction_and_mass_within_bounds():
     env = BimanualEnv(EnvConfig(task="lh1"))
     nominal_mass = env._nominal_mass.copy()

@@ -7,7 +7,8 @@ Action: the 44 joint position targets (``action_mode="joint"``), or the 14-numbe
 ``info``: ``pa_done`` (each reference-plan PA, latched once its predicate is true in plan order, i.e. after
 the arm's earlier steps and the steps it waits for), ``pa_success`` (the predicates evaluated this step: those
 of the steps that are ready and not yet done),
-``reward_terms`` (named terms of the reward function, if any).
+``reward_terms`` (named terms of the reward function, if any); ``sim_unstable`` (True on the step where MuJoCo
+met a NaN, Inf or huge state and reset it: the episode is truncated there, with no reward and nothing latched).
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ from maptca.sim.task_space import CMD_DIM, TaskSpaceLayer
 from maptca.sim.targets import TARGETS
 from maptca.sim.tasks import TASKS, check_task
 
+UNSTABLE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                     mujoco.mjtWarning.mjWARN_BADQACC)
 DRAWER_START = 0.20   # LH#2 starts with the drawer open (m of travel; full-extension slides)
 
 
@@ -173,6 +176,14 @@ class BimanualEnv(gym.Env):
         if self.config.action_mode == "task":
             a = self.layer.command(a)
         self.apply_joint_targets(a)   # MuJoCo clamps the targets to the actuators' ctrlrange
+        if self.sim_unstable():
+            # MuJoCo has reset the state to the model's defaults mid-episode: nothing after this is the episode's
+            # own, so it ends here (truncated, no reward, no PA latched on the reset scene)
+            info = {"reward_terms": {}, "delay_substeps": self.delay, "sim_unstable": True}
+            if self.config.track_pa:
+                info.update(pa_success={}, pa_done=dict(self.pa_done))
+            self.steps += 1
+            return self._obs(), 0.0, False, True, info
         self.pred.refresh()           # predicates (rewards, PA tracking, the operator's checks) see this state
         self.steps += 1
         reward, terms = (0.0, {}) if self.reward_fn is None else self.reward_fn(self)
@@ -180,6 +191,11 @@ class BimanualEnv(gym.Env):
         terminated = bool(self.pa_done) and all(self.pa_done.values())
         truncated = self.steps >= self.config.max_steps
         return self._obs(), float(reward), terminated, truncated, info
+
+    def sim_unstable(self) -> bool:
+        """Whether MuJoCo met a NaN, Inf or huge qpos, qvel or qacc since the reset (it then resets the state to
+        the model's defaults and carries on, keeping only these warning counts)."""
+        return any(self.data.warning[w].number for w in UNSTABLE_WARNINGS)
 
     def apply_joint_targets(self, targets: np.ndarray) -> None:
         """Advances one control period with new joint targets (after the actuation delay)."""
