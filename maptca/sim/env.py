@@ -176,16 +176,12 @@ class BimanualEnv(gym.Env):
         if self.config.action_mode == "task":
             a = self.layer.command(a)
         self.apply_joint_targets(a)   # MuJoCo clamps the targets to the actuators' ctrlrange
+        self.steps += 1
         if self.sim_unstable():
             # MuJoCo has reset the state to the model's defaults mid-episode: nothing after this is the episode's
             # own, so it ends here (truncated, no reward, no PA latched on the reset scene)
-            info = {"reward_terms": {}, "delay_substeps": self.delay, "sim_unstable": True}
-            if self.config.track_pa:
-                info.update(pa_success={}, pa_done=dict(self.pa_done))
-            self.steps += 1
-            return self._obs(), 0.0, False, True, info
+            return self._obs(), 0.0, False, True, {**self._info({}, latch=False), "sim_unstable": True}
         self.pred.refresh()           # predicates (rewards, PA tracking, the operator's checks) see this state
-        self.steps += 1
         reward, terms = (0.0, {}) if self.reward_fn is None else self.reward_fn(self)
         info = self._info(terms)
         terminated = bool(self.pa_done) and all(self.pa_done.values())
@@ -231,13 +227,14 @@ class BimanualEnv(gym.Env):
         env_state = np.concatenate([d.xpos[ids], d.xquat[ids]], axis=1).reshape(-1)
         return {"state": state, "environment_state": env_state}
 
-    def _info(self, terms: dict[str, float]) -> dict:
+    def _info(self, terms: dict[str, float], latch: bool = True) -> dict:
+        """`latch`: evaluate the ready steps' predicates (False: report what is done, evaluate nothing)."""
         info = {"reward_terms": terms, "delay_substeps": self.delay}
         if self.config.track_pa:
             # a step latches as done only in plan order (after its arm's previous step and its `after` steps), so
             # only the steps that are ready and not yet done are evaluated: the frontier of the plan
             now: dict[str, bool] = {}
-            for s in self.plan:
+            for s in self.plan if latch else ():
                 if self.pa_done[s.key] or not all(self.pa_done[k] for k in self._waits_for[s.key]):
                     continue
                 now[s.key] = self.pred.check(s.pa, s.arm, s.body, s.target)
