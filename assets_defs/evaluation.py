@@ -117,6 +117,7 @@ def eval_report(context: AssetExecutionContext, config: EvalReportConfig, storag
             with tracker.run(f"eval_report/{partition}/{ck.method}", tags, params) as run:
                 run({"eval/table_average": report["table_average"], "eval/average_pa_success": report["average_pa_success"],
                      "eval/task_success": report["task_success"],
+                     "eval/sim_unstable_episodes": report["sim_unstable_episodes"],
                      **{f"eval/col/{_metric(k)}": v["rate"] for k, v in report["columns"].items()},
                      **{f"eval/pa/{_metric(k)}": v["rate"] for k, v in report["steps"].items()}}, 0)
                 report["mlflow_run_id"] = run.run_id
@@ -137,6 +138,7 @@ def eval_report(context: AssetExecutionContext, config: EvalReportConfig, storag
         "table": MetadataValue.md(md + "\n\n" + "\n".join(f"- {m}: {reports[m]['trained_on']}" for m in METHODS)),
         "bars": MetadataValue.md(_png_md(out / "bars.png")),
         **{f"average/{m}": round(reports[m]["table_average"], 3) for m in METHODS},
+        **{f"sim_unstable_episodes/{m}": reports[m]["sim_unstable_episodes"] for m in METHODS},
         "episodes": len(seeds), "first_seed": seeds[0],
         "recordings": MetadataValue.json({m: r["path"] for m, r in recordings.items()}),
     })

@@ -151,6 +151,7 @@ def training_metadata(summary: dict, out: Path) -> dict:
         "eval_average_pa_success": round(ev["average_pa_success"], 3),
         "eval_task_success": round(ev["task_success"], 3),
         "eval_episodes": ev["episodes"],
+        "eval_sim_unstable_episodes": ev["sim_unstable_episodes"],
         "pa_success": MetadataValue.md("\n".join(rows)),
         "training_curves": MetadataValue.md(f"![curves](data:image/png;base64,{base64.b64encode(png).decode()})"),
     }

@@ -99,7 +99,12 @@ def test_table_ii_has_the_papers_shape():
     assert table["averages"]["unseen"]["paper"]["TCA"] is None   # the paper's "Fail"
     md = table_markdown(table)
     assert sum(line.startswith("| MAP-TCA |") for line in md.splitlines()) == 6 and "Push drawer" in md
+    assert "unstable simulation" not in md   # no episode was cut short: no line about it
     json.dumps(table)   # JSON-serialisable as written by table_ii
+    reports["lh2"]["TCA"]["sim_unstable_episodes"] = 2
+    md = table_markdown(table_ii(reports))
+    (line,) = [line for line in md.splitlines() if "unstable simulation" in line]
+    assert line.endswith(", ".join(f"{m} {2 if m == 'TCA' else 0}" for m in METHODS))
 
 
 def test_hand_written_reward_is_the_reference_plan_with_fixed_numbers():

@@ -87,6 +87,18 @@ def _assert_same_state(a: dict, b: dict) -> None:
 
 
 # --- BC ---------------------------------------------------------------------------------------------------------
+def test_build_policy_draws_the_same_initial_weights_from_the_same_seed_and_leaves_the_global_generator(lh1):
+    emb = embed_plan(lh1.data.reply, lh1.data.objects, lh1.embedder)
+    state = torch.random.get_rng_state()
+    a = build_policy(lh1.episodes, lh1.data.reply, emb, SIZES, seed=3).state_dict()
+    assert torch.equal(torch.random.get_rng_state(), state)   # the caller's random stream is not consumed
+    torch.rand(7)   # a moved global generator must not matter
+    b = build_policy(lh1.episodes, lh1.data.reply, emb, SIZES, seed=3).state_dict()
+    c = build_policy(lh1.episodes, lh1.data.reply, emb, SIZES, seed=4).state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], c[k]) for k in a if a[k].is_floating_point())
+
+
 def test_bc_resumed_after_an_interruption_equals_the_uninterrupted_run(lh1, tmp_path):
     assert len(lh1.episodes) == 2 and lh1.policy.plan_steps == len(lh1.data.reply.steps)
     # BC's input noise perturbs the measured poses, not the time and the phase clocks (the last 3 of lh1's 17)
@@ -306,3 +318,50 @@ def test_evaluation_cache_returns_the_kept_result_and_misses_on_other_weights_or
     redone = evaluate_policy(reloaded, lh1.spec, seeds, num_envs=2, num_workers=0, progress=False, cache_dir=cache)
     assert redone.returns.tolist() == pytest.approx(first.returns.tolist())
     assert json.loads(kept.read_text())["returns"] == pytest.approx(first.returns.tolist())
+
+
+def test_traced_episodes_replay_the_evaluation_of_the_same_seeds(lh1):
+    from maptca.eval.rollout import evaluate_policy, trace_episodes
+
+    seeds = [10_000, 10_002]
+    policy = copy.deepcopy(lh1.policy)
+    with torch.no_grad():   # distinct per-seed episodes: a policy that moves, so the two scenes' returns differ
+        policy.head[1].bias.add_(0.3)
+    result = evaluate_policy(policy, lh1.spec, seeds, num_envs=2, num_workers=0, progress=False)
+    traces = trace_episodes(policy, lh1.spec, seeds)   # stepped together, one batched policy call per step
+    assert [t.seed for t in traces] == seeds and traces[0].plan_keys == result.plan_keys
+    assert [len(t.reward) for t in traces] == result.lengths.tolist()
+    assert [t.reward.sum() for t in traces] == pytest.approx(result.returns.tolist(), rel=1e-5)
+    assert [t.done[-1].tolist() for t in traces] == result.done.tolist()
+    assert traces[0].reward.sum() != pytest.approx(traces[1].reward.sum())
+
+
+def test_an_episode_cut_by_an_unstable_simulation_is_counted_and_kept_in_the_cache(lh1, tmp_path):
+    from maptca.eval.cache import evaluation_key, load_result
+    from maptca.eval.rollout import evaluate_policy
+    from maptca.policy.runtime import PolicyEnv, PolicyEnvSpec
+
+    class BlowUpEnv(PolicyEnv):   # an object's velocity blows up on the third step of one seed's episode
+        def reset(self, *, seed=None, options=None):
+            self.seed_ = seed
+            return super().reset(seed=seed)
+
+        def step(self, action):
+            if self.seed_ == self.spec_.blow_seed and self.env.steps == 2:
+                self.env.data.qvel[-1] = np.nan
+            return super().step(action)
+
+    @dataclasses.dataclass(frozen=True)
+    class BlowUpSpec(PolicyEnvSpec):
+        blow_seed: int = -1
+
+        def __call__(self):
+            return BlowUpEnv(self)
+
+    spec = BlowUpSpec(**dataclasses.asdict(lh1.spec), blow_seed=10_001)
+    seeds = [10_000, 10_001]
+    result = evaluate_policy(lh1.policy, spec, seeds, num_envs=2, num_workers=0, progress=False, cache_dir=tmp_path)
+    assert result.unstable.tolist() == [False, True] and result.unstable_episodes() == 1
+    assert result.lengths[1] == 3 and result.lengths[0] == lh1.spec.horizon
+    kept = load_result(tmp_path, evaluation_key(lh1.policy, spec, seeds, True))
+    assert kept.unstable.tolist() == [False, True]

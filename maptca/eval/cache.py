@@ -60,7 +60,7 @@ def load_result(cache_dir: str | Path, key: str) -> EvalResult | None:
     try:
         d = json.loads(path.read_text())
         return EvalResult(d["plan_keys"], d["seeds"], np.array(d["done"], bool).reshape(len(d["seeds"]), -1),
-                          np.array(d["returns"], float), np.array(d["lengths"], int))
+                          np.array(d["returns"], float), np.array(d["lengths"], int), np.array(d["unstable"], bool))
     except (OSError, ValueError, KeyError, TypeError):
         return None
 
@@ -69,4 +69,5 @@ def store_result(cache_dir: str | Path, key: str, result: EvalResult) -> None:
     """Writes `result` under `key` atomically."""
     atomic_write_text(Path(cache_dir) / f"{key}.json", json.dumps({
         "plan_keys": result.plan_keys, "seeds": result.seeds, "done": result.done.tolist(),
-        "returns": result.returns.tolist(), "lengths": result.lengths.tolist()}))
+        "returns": result.returns.tolist(), "lengths": result.lengths.tolist(),
+        "unstable": result.unstable.tolist()}))

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from maptca.eval.report import method_report
-from maptca.eval.rollout import EpisodeTrace, EvalResult, evaluate_policy, trace_episode
+from maptca.eval.rollout import EpisodeTrace, EvalResult, evaluate_policy, trace_episodes
 from maptca.planner.schema import PlannerReply
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.train.checkpoint import load_policy
@@ -60,6 +60,6 @@ def evaluate_method(ckpt: MethodCheckpoint, policy, meta: dict, partition: str, 
     report = {**method_report(result.plan_keys, result.done, partition), "method": ckpt.method,
               "trained_on": ckpt.trained_on, "checkpoint": str(ckpt.policy_file), "horizon": spec.horizon,
               "seeds": list(result.seeds), "mean_return": float(np.mean(result.returns)),
-              "use_context": bool(policy.config.use_context)}
-    traces = [trace_episode(policy, spec, s) for s in pick_recorded(result.seeds, result.done, record)]
+              "use_context": bool(policy.config.use_context), "sim_unstable_episodes": result.unstable_episodes()}
+    traces = trace_episodes(policy, spec, pick_recorded(result.seeds, result.done, record))
     return report, result, traces

@@ -123,6 +123,8 @@ def table_ii(reports: Mapping[str, Mapping[str, dict]]) -> dict:
             "cells": {m: [by_method[m]["columns"][c] for c in cols] for m in METHODS if m in by_method},
             "table_average": {m: by_method[m]["table_average"] for m in METHODS if m in by_method},
             "paper": {m: list(v) for m, v in paper.items()},
+            # reports written before the count existed had none to report
+            "sim_unstable": {m: int(by_method[m].get("sim_unstable_episodes", 0)) for m in METHODS if m in by_method},
         }
     for group, parts in (("LH#1-4", ("lh1", "lh2", "lh3", "lh4")), ("unseen", ("lh1_unseen", "lh2_unseen"))):
         present = [p for p in parts if p in reports]
@@ -158,6 +160,9 @@ def table_markdown(table: dict) -> str:
         for m, cells in t["paper"].items():
             shown = " | ".join("Fail" if x is None else f"{x}/{PAPER_N}" for x in cells)
             lines.append(f"| paper {m} | {shown} | |")
+        if any(t.get("sim_unstable", {}).values()):
+            lines += ["", "Episodes cut short by an unstable simulation (counted with the PAs done by then): "
+                      + ", ".join(f"{m} {n}" for m, n in t["sim_unstable"].items())]
         lines.append("")
     lines += ["| average | " + " | ".join(table["methods"]) + " | paper " + " | paper ".join(table["methods"]) + " |",
               "|---" * (2 * len(table["methods"]) + 1) + "|"]

@@ -31,6 +31,11 @@ class EvalResult:
     done: np.ndarray            # (episodes, S) bool
     returns: np.ndarray         # (episodes,)
     lengths: np.ndarray         # (episodes,)
+    unstable: np.ndarray | None = None   # (episodes,) bool: cut short by an unstable simulation (None: none were)
+
+    def __post_init__(self):
+        if self.unstable is None:
+            self.unstable = np.zeros(len(self.seeds), bool)
 
     @property
     def episodes(self) -> int:
@@ -45,6 +50,10 @@ class EvalResult:
 
     def task_success(self) -> float:
         return float(self.done.all(axis=1).mean())
+
+    def unstable_episodes(self) -> int:
+        """Episodes MuJoCo cut short with an unstable simulation: they count as run, with the PAs done by then."""
+        return int(self.unstable.sum())
 
 
 @torch.inference_mode()
@@ -93,7 +102,7 @@ def _run(policy, spec, seeds, num_envs, num_workers, deterministic, progress, de
     rounds = math.ceil(len(seeds) / num_envs)
     n = math.ceil(len(seeds) / rounds)
     num_workers = None if num_workers is None else min(num_workers, n)
-    done_rows, returns, lengths, keys = [], [], [], None
+    done_rows, returns, lengths, unstable, keys = [], [], [], [], None
     with VectorEnv(spec, n, num_workers) as venv:
         batches = range(0, len(seeds), n)
         for b in tqdm(batches, desc="evaluation", leave=False, disable=not progress):
@@ -104,7 +113,7 @@ def _run(policy, spec, seeds, num_envs, num_workers, deterministic, progress, de
             win = WindowBuffer(obs["va"], policy.config.window)
             finished = np.zeros(n, bool)
             ret, length = np.zeros(n), np.zeros(n, int)
-            final: dict[int, dict] = {}
+            final: dict[int, dict] = {}   # env -> the info of its episode's last step
             va = win.buf
             while not finished[:len(batch)].all():
                 action = _act(policy, va, obs["progress"], obs["r_now"][:, 0], deterministic, gen, device)
@@ -114,14 +123,16 @@ def _run(policy, spec, seeds, num_envs, num_workers, deterministic, progress, de
                 ret[live] += reward[live]
                 length[live] += 1
                 for i in np.flatnonzero(ended & live):
-                    final[i] = infos[i]["final_info"]["pa_done"]
+                    final[i] = infos[i]["final_info"]
                     finished[i] = True
                 va = win.push(obs["va"], ended)
             for i in range(len(batch)):
-                done_rows.append([bool(final[i][k]) for k in keys])
+                done_rows.append([bool(final[i]["pa_done"][k]) for k in keys])
                 returns.append(ret[i])
                 lengths.append(length[i])
-    return EvalResult(keys, seeds, np.array(done_rows, bool), np.array(returns), np.array(lengths))
+                unstable.append(bool(final[i].get("sim_unstable", False)))
+    return EvalResult(keys, seeds, np.array(done_rows, bool), np.array(returns), np.array(lengths),
+                      np.array(unstable, bool))
 
 
 @dataclass
@@ -140,31 +151,47 @@ class EpisodeTrace:
 
 
 @torch.inference_mode()
-def trace_episode(policy: TCAPolicy, spec: PolicyEnvSpec, seed: int, deterministic: bool = True) -> EpisodeTrace:
-    """Runs one episode in this process (as `evaluate_policy` does, same seed and actions) and keeps its trace."""
+def trace_episodes(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int], deterministic: bool = True
+                   ) -> list[EpisodeTrace]:
+    """Runs one episode per seed in this process (as `evaluate_policy` does, same seeds and actions) and keeps
+    their traces. The episodes step in lockstep with one batched policy call per step: a recording of three
+    episodes costs about one policy call per step instead of three."""
+    seeds = [int(s) for s in seeds]
     policy.eval()
     device = next(policy.parameters()).device
-    env = spec()
+    envs = [spec() for _ in seeds]
     try:
-        inner = env.env
-        obs, info = env.reset(seed=int(seed))
-        keys = list(info["pa_done"])
-        win = WindowBuffer(obs["va"][None], policy.config.window)
-        va, frames = win.buf, []
+        obs, keys, wins = [], None, []
+        for env, seed in zip(envs, seeds):
+            o, info = env.reset(seed=seed)
+            keys = keys or list(info["pa_done"])
+            obs.append(o)
+            wins.append(WindowBuffer(o["va"][None], policy.config.window))
+        frames: list[list] = [[] for _ in seeds]
+        live = list(range(len(seeds)))
         gen = torch.Generator().manual_seed(0)
-        while True:
-            action = _act(policy, va, obs["progress"][None], obs["r_now"], deterministic, gen, device)[0]
-            obs, reward, term, trunc, info = env.step(action)
-            d = inner.data
-            frames.append((d.qpos[inner.h.robot.qpos].copy(),
-                           np.stack([d.xpos[inner.h.body_id[b]] for b in inner.h.task_bodies]),
-                           {arm: (s.key if (s := inner.active_step(arm)) is not None else None) for arm in ("left", "right")},
-                           np.array([info["pa_done"][k] for k in keys]), float(reward)))
-            if term or trunc:
-                break
-            va = win.push(obs["va"][None], np.zeros(1, bool))
-        return EpisodeTrace(spec.task, int(seed), keys, list(inner.h.task_bodies),
-                            np.stack([f[0] for f in frames]), np.stack([f[1] for f in frames]),
-                            [f[2] for f in frames], np.stack([f[3] for f in frames]), np.array([f[4] for f in frames]))
+        while live:
+            actions = _act(policy, np.concatenate([wins[i].buf for i in live]),
+                           np.stack([obs[i]["progress"] for i in live]), np.stack([obs[i]["r_now"][0] for i in live]),
+                           deterministic, gen, device)
+            still = []
+            for i, action in zip(live, actions):
+                obs[i], reward, term, trunc, info = envs[i].step(action)
+                inner = envs[i].env
+                d = inner.data
+                frames[i].append((d.qpos[inner.h.robot.qpos].copy(),
+                                  np.stack([d.xpos[inner.h.body_id[b]] for b in inner.h.task_bodies]),
+                                  {arm: (s.key if (s := inner.active_step(arm)) is not None else None)
+                                   for arm in ("left", "right")},
+                                  np.array([info["pa_done"][k] for k in keys]), float(reward)))
+                if not (term or trunc):
+                    wins[i].push(obs[i]["va"][None], np.zeros(1, bool))
+                    still.append(i)
+            live = still
+        return [EpisodeTrace(spec.task, seed, keys, list(env.env.h.task_bodies),
+                             np.stack([f[0] for f in fr]), np.stack([f[1] for f in fr]), [f[2] for f in fr],
+                             np.stack([f[3] for f in fr]), np.array([f[4] for f in fr]))
+                for seed, env, fr in zip(seeds, envs, frames)]
     finally:
-        env.close()
+        for env in envs:
+            env.close()

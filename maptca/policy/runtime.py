@@ -54,7 +54,8 @@ class PolicyEnvSpec:
 
 class PolicyEnv(gym.Env):
     """Observations: ``va`` (F,), ``progress`` (max_plan_steps, 3), ``r_now`` (1,); reward R_LLM; ``info``
-    keeps only ``pa_done`` (small, as it crosses process pipes every step)."""
+    keeps only ``pa_done`` and, on the step where MuJoCo reported an unstable simulation (the episode is cut
+    there, `BimanualEnv.step`), ``sim_unstable`` (small, as it crosses process pipes every step)."""
 
     def __init__(self, spec: PolicyEnvSpec):
         reply = PlannerReply.model_validate_json(spec.reply_json)
@@ -101,7 +102,8 @@ class PolicyEnv(gym.Env):
         if a.shape != (ACTION_DIM,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be {ACTION_DIM} finite numbers; got shape {a.shape}: {a!r:.120}")
         o, r, terminated, truncated, info = self.env.step(command_from_action(a, self.env.layer))
-        return self._observe(o), r, terminated, truncated, {"pa_done": info["pa_done"]}
+        out = {"pa_done": info["pa_done"], **({"sim_unstable": True} if info.get("sim_unstable") else {})}
+        return self._observe(o), r, terminated, truncated, out
 
     def close(self):
         self.env.close()

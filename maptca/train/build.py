@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import torch
 
 from maptca.planner.schema import PlannerReply
 from maptca.policy.config import TCAConfig
@@ -19,8 +20,9 @@ def embed_plan(reply: PlannerReply, objects: Sequence[str], embedder) -> np.ndar
 
 
 def build_policy(episodes: list[DemoEpisode], reply: PlannerReply, step_embeddings: np.ndarray,
-                 sizes: dict | None = None, noise_mask: np.ndarray | None = None) -> TCAPolicy:
-    """A fresh TCA policy whose context buffers come from `reply` and the first demo episode.
+                 sizes: dict | None = None, noise_mask: np.ndarray | None = None, seed: int = 0) -> TCAPolicy:
+    """A fresh TCA policy whose context buffers come from `reply` and the first demo episode, its weights
+    initialised from `seed` (the same seed, the same weights; torch's global generator is left as it was).
 
     Args:
         sizes: `TCAConfig` fields to override (window, d_model, ...); the input dims are set from the data.
@@ -33,5 +35,9 @@ def build_policy(episodes: list[DemoEpisode], reply: PlannerReply, step_embeddin
     ctx = build_context(episodes, plan, probe.demo_tokens)
     config = TCAConfig(va_dim=episodes[0].va.shape[1], plan_token_dim=plan_token_dim(step_embeddings.shape[1]),
                        demo_token_dim=ctx.demo_static.shape[1], **sizes)
-    return TCAPolicy(config, ctx.va_mean, ctx.va_std, ctx.plan_static, ctx.demo_static, ctx.demo_reward,
-                     ctx.action_mean, ctx.action_std, episodes[0].noise_mask if noise_mask is None else noise_mask)
+    # the initial weights are part of what a training's seed fixes: drawn from torch's global generator, two
+    # trainings with the same config differed by up to 0.3 in closed-loop PA success on lh1 (README)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return TCAPolicy(config, ctx.va_mean, ctx.va_std, ctx.plan_static, ctx.demo_static, ctx.demo_reward,
+                         ctx.action_mean, ctx.action_std, episodes[0].noise_mask if noise_mask is None else noise_mask)

@@ -85,7 +85,8 @@ class CheckpointEval:
 def _eval_summary(result: EvalResult) -> dict:
     return {"episodes": result.episodes, "seeds": result.seeds, "pa_success": result.pa_success(),
             "average_pa_success": result.average_pa_success(), "task_success": result.task_success(),
-            "mean_return": float(np.mean(result.returns)), "mean_length": float(np.mean(result.lengths))}
+            "mean_return": float(np.mean(result.returns)), "mean_length": float(np.mean(result.lengths)),
+            "sim_unstable_episodes": result.unstable_episodes()}
 
 
 def _mlflow_run_id(work: Path, key: str) -> str | None:
@@ -102,7 +103,8 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     """BC on LH_demo: writes policy.pt, metrics.json and curves.png to `out_dir` atomically; returns the summary.
     `run_name`: the MLflow run's name, before ``/<partition>``."""
     episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, data.reply.steps)
-    policy = build_policy(episodes, data.reply, embed_plan(data.reply, data.objects, embedder), sizes)
+    policy = build_policy(episodes, data.reply, embed_plan(data.reply, data.objects, embedder), sizes,
+                          seed=config.seed)
     train_eps, val_eps = split_episodes(episodes, val_fraction, config.seed)
     S, W = policy.config.max_plan_steps, policy.config.window
     train = to_samples(train_eps, W, S)
@@ -120,7 +122,8 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
                    "eval": _eval_summary(ev), "horizon": data.horizon, "train_samples": len(train),
                    "val_samples": len(val), "params": params, "mlflow_run_id": run.run_id,
                    "resumed_from_epoch": result.resumed_from_epoch}
-        run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success()},
+        run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success(),
+             "eval/sim_unstable_episodes": ev.unstable_episodes()},
             len(result.history))
         with atomic_dir(out_dir) as tmp:
             save_policy(policy, tmp / POLICY_FILE, {"partition": data.partition, "task": data.task,
@@ -161,7 +164,8 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
                    "eval": _eval_summary(ev), "horizon": data.horizon, "global_step": result.global_step,
                    "params": params, "mlflow_run_id": run.run_id,
                    "resumed_from_iteration": result.resumed_from_iteration}
-        run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success()},
+        run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success(),
+             "eval/sim_unstable_episodes": ev.unstable_episodes()},
             result.global_step)
         with atomic_dir(out_dir) as tmp:
             save_policy(policy, tmp / POLICY_FILE, {**meta, "method": "dappo"})
