@@ -102,7 +102,9 @@ class PolicyEnv(gym.Env):
         if a.shape != (ACTION_DIM,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be {ACTION_DIM} finite numbers; got shape {a.shape}: {a!r:.120}")
         o, r, terminated, truncated, info = self.env.step(command_from_action(a, self.env.layer))
-        out = {"pa_done": info["pa_done"], **({"sim_unstable": True} if info.get("sim_unstable") else {})}
+        out = {"pa_done": info["pa_done"]}
+        if info.get("sim_unstable"):
+            out["sim_unstable"] = True
         return self._observe(o), r, terminated, truncated, out
 
     def close(self):
