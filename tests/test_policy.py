@@ -234,6 +234,18 @@ def test_bc_overfits_a_tiny_demo_set(tmp_path):
     assert (tmp_path / "state.pt").exists()
 
 
+def test_pad_progress_appends_zero_rows_and_refuses_a_longer_plan():
+    from maptca.policy.features import pad_progress
+
+    p = np.random.default_rng(0).normal(size=(5, 3, 3))   # (T, S, 3)
+    out = pad_progress(p, 8)
+    assert out.shape == (5, 8, 3) and out.dtype == np.float32
+    np.testing.assert_array_equal(out[:, :3], p.astype(np.float32))
+    assert not out[:, 3:].any()
+    with pytest.raises(ValueError, match="max_plan_steps=2"):
+        pad_progress(p, 2)
+
+
 # --- the action: target poses -> task-space commands ------------------------------------------------------------
 def test_rot6d_to_mat_returns_a_rotation_matrix():
     rng = np.random.default_rng(0)
@@ -241,6 +253,7 @@ def test_rot6d_to_mat_returns_a_rotation_matrix():
         R = rot6d_to_mat(rng.normal(size=6))
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
         assert np.linalg.det(R) == pytest.approx(1.0)
+        np.testing.assert_array_equal(R[:, 2], np.cross(R[:, 0], R[:, 1]))   # the written-out cross product
     # the first two columns of a rotation matrix give it back
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)

@@ -14,6 +14,7 @@ is executed: the spec only fills in numbers of these fixed terms.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -127,7 +128,8 @@ class RewardLLM:
 
     def _shaped(self, t: _Term, data: mujoco.MjData) -> tuple[float, float | None]:
         """An active step's R_dist and its R_align (None when the step has no tilt goal)."""
-        d = float(np.linalg.norm(data.site_xpos[self.site[t.arm]] - self.goal(t, data)))
+        v = data.site_xpos[self.site[t.arm]] - self.goal(t, data)
+        d = math.sqrt(v.dot(v))   # np.linalg.norm's formula without its call overhead (every step, every active PA)
         rd = t.spec.w_dist * (1.0 - np.tanh(d / t.spec.dist_scale))
         if t.spec.goal_tilt_deg is None or t.spec.w_align <= 0:
             return rd, None

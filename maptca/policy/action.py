@@ -12,6 +12,8 @@ on what the policy sees (the objects' poses) and an error in one step does not c
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -24,12 +26,20 @@ ACTION_DIM = 2 * PER_ARM
 
 
 def rot6d_to_mat(r6: np.ndarray) -> np.ndarray:
-    """(6,) two columns -> (3, 3) rotation matrix by Gram-Schmidt."""
+    """(6,) two columns -> (3, 3) rotation matrix by Gram-Schmidt.
+
+    Written out on three-vectors (called twice per env step): `np.linalg.norm`, `np.cross` and `np.stack` cost
+    more in call overhead than their arithmetic, and these are the same operations (the same numbers)."""
     a, b = r6[:3], r6[3:]
-    x = a / max(np.linalg.norm(a), 1e-9)
-    b = b - np.dot(x, b) * x
-    y = b / max(np.linalg.norm(b), 1e-9)
-    return np.stack([x, y, np.cross(x, y)], axis=1)
+    x = a / max(math.sqrt(a.dot(a)), 1e-9)
+    b = b - x.dot(b) * x
+    y = b / max(math.sqrt(b.dot(b)), 1e-9)
+    m = np.empty((3, 3))
+    m[:, 0], m[:, 1] = x, y
+    m[0, 2] = x[1] * y[2] - x[2] * y[1]
+    m[1, 2] = x[2] * y[0] - x[0] * y[2]
+    m[2, 2] = x[0] * y[1] - x[1] * y[0]
+    return m
 
 
 def pose_action(target_pose: np.ndarray, closure: np.ndarray) -> np.ndarray:

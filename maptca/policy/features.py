@@ -135,8 +135,10 @@ def pad_progress(progress: np.ndarray, max_plan_steps: int) -> np.ndarray:
     S = progress.shape[-2]
     if S > max_plan_steps:
         raise ValueError(f"the plan has {S} steps, more than max_plan_steps={max_plan_steps}")
-    pad = [(0, 0)] * (progress.ndim - 2) + [(0, max_plan_steps - S), (0, 0)]
-    return np.pad(progress, pad).astype(np.float32)
+    # zeros and a slice rather than np.pad: this runs on every env step, and np.pad's set-up costs more than the copy
+    out = np.zeros(progress.shape[:-2] + (max_plan_steps, progress.shape[-1]), np.float32)
+    out[..., :S, :] = progress
+    return out
 
 
 def demo_tokens(va_normalised: np.ndarray, reward_now: np.ndarray, progress: np.ndarray, k: int

@@ -7,6 +7,8 @@ closure in [0, 1]. 14 numbers in all.
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -62,8 +64,8 @@ class TaskSpaceLayer:
 
     def hand_targets(self, arm: str, closure: float) -> np.ndarray:
         c, P = self.synergy[arm]
-        x = float(np.clip(closure, c[0], c[-1]))
-        k = int(np.clip(np.searchsorted(c, x) - 1, 0, len(c) - 2))
+        x = float(min(max(closure, c[0]), c[-1]))   # np.clip's arithmetic, without its overhead (every step)
+        k = min(max(int(np.searchsorted(c, x)) - 1, 0), len(c) - 2)
         w = (x - c[k]) / (c[k + 1] - c[k])
         return (1 - w) * P[k] + w * P[k + 1]
 
@@ -83,17 +85,17 @@ class TaskSpaceLayer:
         for k, arm in enumerate(ARMS):
             c = cmd[k * CMD_PER_ARM:(k + 1) * CMD_PER_ARM]
             dpos = c[:3]
-            n = float(np.linalg.norm(dpos))
+            n = math.sqrt(dpos.dot(dpos))   # np.linalg.norm's own formula, without its call overhead (every step)
             if n > MAX_DPOS:
                 dpos = dpos * (MAX_DPOS / n)
             drot = c[3:6]
-            a = float(np.linalg.norm(drot))
+            a = math.sqrt(drot.dot(drot))
             quat = self.quat[arm]
             if a > 1e-9:
                 if a > MAX_DROT:
                     drot = drot * (MAX_DROT / a)
                 dq = np.zeros(4)
-                mujoco.mju_axisAngle2Quat(dq, drot / np.linalg.norm(drot), min(a, MAX_DROT))
+                mujoco.mju_axisAngle2Quat(dq, drot / math.sqrt(drot.dot(drot)), min(a, MAX_DROT))
                 mujoco.mju_mulQuat(self._tmp, dq, quat)
                 quat = self._tmp.copy()
             if n > 0 or a > 1e-9:
