@@ -86,6 +86,36 @@ def _assert_same_state(a: dict, b: dict) -> None:
         assert torch.allclose(a[k].float(), b[k].float(), atol=1e-6, rtol=0), k
 
 
+# --- what the policy reads ---------------------------------------------------------------------------------------
+def test_a_spheres_orientation_is_left_out_of_the_va_frame_offline_and_online(lh1):
+    """lh1's apple and orange are spheres: the demos' frames and the live env's both carry the identity quaternion
+    for them whatever the bodies' real orientation, and the same positions; other shapes keep theirs."""
+    from maptca.policy.features import VAFeatures, unoriented_bodies
+    from maptca.policy.runtime import PolicyEnv
+
+    identity = np.array([1.0, 0.0, 0.0, 0.0], np.float32)
+    quats = [slice(7 * b + 3, 7 * b + 7) for b in (0, 1)]
+    for e in lh1.episodes:
+        for q in quats:
+            np.testing.assert_array_equal(e.va[:, q], np.broadcast_to(identity, (len(e.va), 4)))
+    env = PolicyEnv(lh1.spec)
+    try:
+        obs, _ = env.reset(seed=3)
+        real = env.env._obs()["environment_state"]
+        assert not np.allclose(real[quats[0]], identity)   # the scene turned the apple at reset
+        for q in quats:
+            np.testing.assert_array_equal(obs["va"][q], identity)
+        np.testing.assert_allclose(obs["va"][:3], real[:3], rtol=1e-6)   # its position is still observed
+    finally:
+        env.close()
+    assert unoriented_bodies(("obj_a", "obj_b", "drawer"), ("box", "soap")) == ()
+    assert unoriented_bodies(("obj_a", "obj_b", "tray"), ("peach", "pear")) == (0,)
+    pose = np.arange(14, dtype=float)
+    np.testing.assert_array_equal(VAFeatures("lh2", 2, 100).frame(np.zeros(88), pose, 0, np.zeros(2))[:14], pose)
+    with pytest.raises(ValueError, match="unoriented bodies must be in"):
+        VAFeatures("lh1", 2, 100, unoriented=(2,))
+
+
 # --- BC ---------------------------------------------------------------------------------------------------------
 def test_build_policy_draws_the_same_initial_weights_from_the_same_seed_and_leaves_the_global_generator(lh1):
     emb = embed_plan(lh1.data.reply, lh1.data.objects, lh1.embedder)

@@ -1,8 +1,8 @@
 """What the TCA policy reads, built by the same functions from a recorded LH demo (offline, for BC and the demo
 loss) and from the live env (online, for DA-PPO and evaluation):
 
-- VA frame (F,): every task body's pose, the episode time t / horizon, and per arm a phase clock (steps since
-  its current plan step became active); with ``robot_state`` also the robot's 44 joint positions and
+- VA frame (F,): every task body's pose (a sphere's without its orientation: `SYMMETRIC_SHAPES`), the episode
+  time t / horizon, and per arm a phase clock (steps since its current plan step became active); with ``robot_state`` also the robot's 44 joint positions and
   velocities, each hand's grasp-site pose by forward kinematics and each body's position relative to each hand.
   The robot state is off by default: the policy's action is an absolute hand target, and a cloned policy that
   sees where its hand is learns to copy it ("target = here"), so its hands stall (measured in the README).
@@ -22,12 +22,29 @@ import numpy as np
 from maptca.data.pa_specs import pa_language
 from maptca.planner.schema import PlannerReply
 from maptca.sim.ik import ArmIK
+from maptca.sim.objects import CATALOGUE
 from maptca.sim.predicates import PA_NAMES
 from maptca.sim.robot import ARMS, arm_slice
 from maptca.sim.scene import compile_scene
 
 SLOTS = ("obj_a", "obj_b")
 QVEL_SCALE = 0.1   # joint velocities are an order of magnitude larger than positions
+
+# Shapes whose orientation the VA frame leaves out (a constant identity quaternion in its place): nothing the
+# task or a grasp depends on turns with a sphere, while a fruit rolling in the bowl turns it arbitrarily. A
+# released apple lay rolled over in the bowl at 11 of the demos' stds from their mean quaternion, and the cloned
+# policy's second arm, reacting to it, almost never reached the bowl (README: BC on lh1, mean of three seeds,
+# 0.56 -> 0.62; lh4, whose peach is a sphere, 0.42 -> 0.55). A box's or a pear's heading decides its grasp.
+SYMMETRIC_SHAPES = ("sphere",)
+IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def unoriented_bodies(bodies: Sequence[str], objects: Sequence[str]) -> tuple[int, ...]:
+    """Indices into `bodies` (the scene's task bodies, observation order) of the slot objects whose shape is in
+    SYMMETRIC_SHAPES; `objects`: the catalogue objects in slot order."""
+    names = dict(zip(SLOTS, objects))
+    return tuple(i for i, b in enumerate(bodies)
+                 if b in names and names[b] in CATALOGUE and CATALOGUE[names[b]].shape in SYMMETRIC_SHAPES)
 
 
 CLOCK_SCALE = 100.0   # steps: a phase clock of 1.0 is 4 s into a plan step
@@ -70,10 +87,18 @@ class PhaseClock:
 class VAFeatures:
     """VA frame features of one scene (task and its observed bodies)."""
 
-    def __init__(self, task: str, n_bodies: int, horizon: int, robot_state: bool = False):
+    def __init__(self, task: str, n_bodies: int, horizon: int, robot_state: bool = False,
+                 unoriented: Sequence[int] = ()):
+        """`unoriented`: indices of the bodies whose orientation is left out (`unoriented_bodies`)."""
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1 step; got {horizon}")
+        if any(not 0 <= b < n_bodies for b in unoriented):
+            raise ValueError(f"unoriented bodies must be in [0, {n_bodies}); got {list(unoriented)}")
         self.robot_state = robot_state
+        quat = np.zeros((n_bodies, 7), bool)
+        quat[list(unoriented), 3:] = True
+        self._fixed = quat.reshape(-1)   # env_state entries replaced by the identity quaternion
+        self._fixed_value = np.tile(np.concatenate([np.zeros(3), IDENTITY_QUAT]), n_bodies)
         if robot_state:
             model = compile_scene(task)
             self.fk = {arm: ArmIK(model, arm) for arm in ARMS}
@@ -90,6 +115,8 @@ class VAFeatures:
     def frame(self, state: np.ndarray, env_state: np.ndarray, t: int, clock: np.ndarray) -> np.ndarray:
         """(F,) from state (88,) = qpos, qvel of the robot, env_state (7 n,) = body poses, step t, the phase
         clock (2,)."""
+        if self._fixed.any():
+            env_state = np.where(self._fixed, self._fixed_value, env_state)
         parts = [env_state, [t / self.horizon], clock]
         if self.robot_state:
             hands, rel = [], []

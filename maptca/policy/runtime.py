@@ -19,9 +19,10 @@ import numpy as np
 from maptca.planner.reward import RewardLLM, to_pa_steps
 from maptca.policy.action import ACTION_DIM, command_from_action
 from maptca.planner.schema import PlannerReply
-from maptca.policy.features import PhaseClock, VAFeatures, pad_progress
+from maptca.policy.features import PhaseClock, VAFeatures, pad_progress, unoriented_bodies
 from maptca.sim.env import BimanualEnv, EnvConfig
 from maptca.sim.robot import ARMS
+from maptca.sim.tasks import TASKS
 from maptca.teleop.scripted import ScriptedOperator
 
 
@@ -65,7 +66,9 @@ class PolicyEnv(gym.Env):
         self.reward = self.env.reward_fn = RewardLLM(reply, self.env.model)
         self.device = ScriptedOperator(self.env)   # only its per-PA hand presets are used
         self._active: dict[str, str | None] = {}
-        self.va = VAFeatures(spec.task, len(self.env.h.task_bodies), spec.horizon, spec.robot_state)
+        bodies = self.env.h.task_bodies
+        self.va = VAFeatures(spec.task, len(bodies), spec.horizon, spec.robot_state,
+                             unoriented_bodies(bodies, spec.objects or TASKS[spec.task].default_objects))
         self.clock = PhaseClock([s.arm for s in self.env.plan])
         self.observation_space = gym.spaces.Dict({
             "va": gym.spaces.Box(-np.inf, np.inf, (self.va.dim,), np.float32),

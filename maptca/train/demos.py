@@ -3,6 +3,7 @@ demo tokens, VA normalisation) built from them."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import groupby
@@ -13,11 +14,13 @@ import torch
 
 from maptca.data.dpa import load_lerobot
 from maptca.data.features import ACTION_TASK_SPACE, OBS_ENV_STATE, OBS_STATE
-from maptca.planner.lh_demo_io import PLAN_PROGRESS, REWARD_NOW, TARGET_POSE
+from maptca.planner.lh_demo_io import LH_META, PLAN_PROGRESS, REWARD_NOW, TARGET_POSE
 from maptca.policy.action import PER_ARM, pose_action
-from maptca.policy.features import VAFeatures, active_row, arm_rows, demo_tokens, pad_progress, windows
+from maptca.policy.features import (VAFeatures, active_row, arm_rows, demo_tokens, pad_progress,
+                                    unoriented_bodies, windows)
 from maptca.policy.tca import VA_STD_FLOOR
 from maptca.sim.robot import ARMS
+from maptca.sim.tasks import TASKS
 
 
 @dataclass
@@ -99,13 +102,16 @@ def load_lh_demo(root: str | Path, task: str, horizon: int, steps: Sequence, rob
                  goal_pas: Sequence[str] = GOAL_PAS, pause_pas: Sequence[str] = PAUSE_PAS) -> list[DemoEpisode]:
     """Every episode of the LH_demo dataset at `root`, featurised for the policy (VA time scale `horizon`;
     `steps`: the plan's steps, `PlanStep`s; actions relabelled by `relabel_goals` with `goal_pas` and `pause_pas`)."""
-    data = load_lerobot(root).hf_dataset.with_format("numpy")
+    dataset = load_lerobot(root)
+    data = dataset.hf_dataset.with_format("numpy")
     ep = np.asarray(data["episode_index"]).reshape(-1)
     state, env_state = np.stack(data[OBS_STATE]), np.stack(data[OBS_ENV_STATE])
     progress, r_now = np.stack(data[PLAN_PROGRESS]), np.stack(data[REWARD_NOW]).reshape(-1)
     command, target = np.stack(data[ACTION_TASK_SPACE]), np.stack(data[TARGET_POSE]).reshape(-1, 2, 7)
     action = pose_action(target, command[:, [6, 13]])
-    va = VAFeatures(task, env_state.shape[1] // 7, horizon, robot_state)
+    bodies = [n.split(".")[0] for n in dataset.meta.features[OBS_ENV_STATE]["names"][::7]]   # "obj_a.x", ...
+    objects = json.loads((Path(root) / LH_META).read_text()).get("objects") or TASKS[task].default_objects
+    va = VAFeatures(task, len(bodies), horizon, robot_state, unoriented_bodies(bodies, objects))
     step_arms = [s.arm for s in steps]
     out = []
     for e in np.unique(ep):
