@@ -108,6 +108,16 @@ def test_a_spheres_orientation_is_left_out_of_the_va_frame_offline_and_online(lh
         np.testing.assert_allclose(obs["va"][:3], real[:3], rtol=1e-6)   # its position is still observed
     finally:
         env.close()
+    # the seen task's policy on unseen objects (ellipsoids) reads the frame it was trained on (spheres: none)
+    unseen = dataclasses.replace(lh1.spec, objects=("strawberry", "lemon"))
+    for spec, oriented in ((unseen, True), (dataclasses.replace(unseen, trained_objects=("apple", "orange")), False)):
+        env = PolicyEnv(spec)
+        try:
+            obs, _ = env.reset(seed=3)
+            assert np.allclose(obs["va"][quats[0]], env.env._obs()["environment_state"][quats[0]]) == oriented
+            assert np.array_equal(obs["va"][quats[0]], identity) != oriented
+        finally:
+            env.close()
     assert unoriented_bodies(("obj_a", "obj_b", "drawer"), ("box", "soap")) == ()
     assert unoriented_bodies(("obj_a", "obj_b", "tray"), ("peach", "pear")) == (0,)
     pose = np.arange(14, dtype=float)

@@ -36,6 +36,10 @@ class PolicyEnvSpec:
         horizon: steps per episode before truncation (also the time scale of the VA frame).
         max_plan_steps: plan progress rows (padded).
         robot_state: the VA frame includes the robot's joints and hand poses (`VAFeatures`).
+        trained_objects: the objects of the scene the policy was trained on, which decide whose orientation its
+            VA frame leaves out (`unoriented_bodies`); () = `objects`. A seen task's policy evaluated on unseen
+            objects reads the frame it was trained on: lh1's policy, trained on spheres, sees no orientation
+            for the ellipsoids that replace them either.
     """
 
     task: str
@@ -44,6 +48,7 @@ class PolicyEnvSpec:
     horizon: int
     max_plan_steps: int
     robot_state: bool = False
+    trained_objects: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.horizon < 1:
@@ -68,7 +73,8 @@ class PolicyEnv(gym.Env):
         self._active: dict[str, str | None] = {}
         bodies = self.env.h.task_bodies
         self.va = VAFeatures(spec.task, len(bodies), spec.horizon, spec.robot_state,
-                             unoriented_bodies(bodies, spec.objects or TASKS[spec.task].default_objects))
+                             unoriented_bodies(bodies, spec.trained_objects or spec.objects
+                                               or TASKS[spec.task].default_objects))
         self.clock = PhaseClock([s.arm for s in self.env.plan])
         self.observation_space = gym.spaces.Dict({
             "va": gym.spaces.Box(-np.inf, np.inf, (self.va.dim,), np.float32),
