@@ -2,10 +2,11 @@
 loss) and from the live env (online, for DA-PPO and evaluation):
 
 - VA frame (F,): every task body's pose (a sphere's without its orientation: `SYMMETRIC_SHAPES`), the episode
-  time t / horizon, and per arm a phase clock (steps since its current plan step became active); with ``robot_state`` also the robot's 44 joint positions and
-  velocities, each hand's grasp-site pose by forward kinematics and each body's position relative to each hand.
-  The robot state is off by default: the policy's action is an absolute hand target, and a cloned policy that
-  sees where its hand is learns to copy it ("target = here"), so its hands stall (measured in the README).
+  time t / horizon, and per arm a phase clock (steps since its current plan step became active); with
+  ``robot_state`` also the robot's 44 joint positions and velocities, each hand's grasp-site pose by forward
+  kinematics and each body's position relative to each hand. The robot state is off by default: the policy's
+  action is an absolute hand target, and a cloned policy that sees where its hand is learns to copy it
+  ("target = here"), so its hands stall (measured in the README).
 - LH_plan tokens (S, P): per plan step the Sentence-BERT embedding of its language ("grasp the apple with the
   left hand"), the arm, the PA, as one-hots.
 - plan progress (S, 3): R_LLM(o_t) per step (`RewardLLM.progress`: done, active, shaped term).
@@ -98,6 +99,7 @@ class VAFeatures:
         quat = np.zeros((n_bodies, 7), bool)
         quat[list(unoriented), 3:] = True
         self._fixed = quat.reshape(-1)   # env_state entries replaced by the identity quaternion
+        self._any_fixed = bool(self._fixed.any())
         self._fixed_value = np.tile(np.concatenate([np.zeros(3), IDENTITY_QUAT]), n_bodies)
         if robot_state:
             model = compile_scene(task)
@@ -115,7 +117,7 @@ class VAFeatures:
     def frame(self, state: np.ndarray, env_state: np.ndarray, t: int, clock: np.ndarray) -> np.ndarray:
         """(F,) from state (88,) = qpos, qvel of the robot, env_state (7 n,) = body poses, step t, the phase
         clock (2,)."""
-        if self._fixed.any():
+        if self._any_fixed:
             env_state = np.where(self._fixed, self._fixed_value, env_state)
         parts = [env_state, [t / self.horizon], clock]
         if self.robot_state:
