@@ -22,7 +22,6 @@ from maptca.planner.schema import PlannerReply
 from maptca.policy.features import PhaseClock, VAFeatures, pad_progress, unoriented_bodies
 from maptca.sim.env import BimanualEnv, EnvConfig
 from maptca.sim.robot import ARMS
-from maptca.sim.tasks import TASKS
 from maptca.teleop.scripted import ScriptedOperator
 
 
@@ -73,8 +72,7 @@ class PolicyEnv(gym.Env):
         self._active: dict[str, str | None] = {}
         bodies = self.env.h.task_bodies
         self.va = VAFeatures(spec.task, len(bodies), spec.horizon, spec.robot_state,
-                             unoriented_bodies(bodies, spec.trained_objects or spec.objects
-                                               or TASKS[spec.task].default_objects))
+                             unoriented_bodies(bodies, spec.trained_objects or self.env.objects))
         self.clock = PhaseClock([s.arm for s in self.env.plan])
         self.observation_space = gym.spaces.Dict({
             "va": gym.spaces.Box(-np.inf, np.inf, (self.va.dim,), np.float32),
