@@ -47,15 +47,15 @@ PRESETS: dict[str, dict[str, Any]] = {
 def _with_baselines(ops: dict[str, Any], evaluation: dict[str, Any], check_episodes: int) -> dict[str, Any]:
     """`ops` plus the baselines' sections, copied from MAP-TCA's (the same demo count and training budget).
 
-    The baselines' own post-training evaluations are only a sanity check (`check_episodes` each): their Table II
-    numbers come from `eval_report`, on the seeds MAP-TCA is evaluated on."""
+    The baselines' BC check is only a sanity check (`check_episodes`); their DA-PPO check runs the episodes of
+    MAP-TCA's, which are `eval_report`'s seeds: on a seen task `eval_report` reads that result from the
+    evaluation cache instead of running it again."""
     ops = copy.deepcopy(ops)
     ops["lh_teleop_dataset"] = copy.deepcopy(ops["lh_demo"])
     training = {"bc": ops["bc_checkpoint"]["config"], "dappo": ops["dappo_checkpoint"]["config"]}
     for name in ("tca_checkpoint", "damat_checkpoint"):
         ops[name] = {"config": copy.deepcopy(training)}
-        for stage in ("bc", "dappo"):
-            ops[name]["config"][stage]["eval_episodes"] = check_episodes
+        ops[name]["config"]["bc"]["eval_episodes"] = check_episodes
     ops["eval_report"] = {"config": evaluation}
     return ops
 

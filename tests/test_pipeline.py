@@ -33,6 +33,19 @@ def test_presets_selectable():
         run_config("huge")
 
 
+def test_the_default_checks_run_eval_reports_episodes_so_it_reads_them_from_the_cache():
+    """MAP-TCA's and the baselines' DA-PPO checks evaluate the policy eval_report evaluates, on its seeds: the
+    same episodes and first seed are one evaluation, read from the cache (a smaller check would be run twice)."""
+    ops = run_config("default")["ops"]
+    report = {"episodes": 25, "seed": 20_000, **ops["eval_report"]["config"]}
+    for name, section in (("dappo_checkpoint", ops["dappo_checkpoint"]["config"]),
+                          ("tca_checkpoint", ops["tca_checkpoint"]["config"]["dappo"]),
+                          ("damat_checkpoint", ops["damat_checkpoint"]["config"]["dappo"])):
+        assert section["eval_episodes"] == report["episodes"], name
+        assert section.get("eval_seed", 20_000) == report["seed"], name
+    assert ops["tca_checkpoint"]["config"]["bc"]["eval_episodes"] == 5   # the baselines' BC check: a sanity check
+
+
 def test_storage_writes_atomically(tmp_path):
     storage = Storage(root=str(tmp_path))
     with storage.atomic_dir("a", "b") as tmp:

@@ -360,6 +360,33 @@ def test_evaluation_cache_returns_the_kept_result_and_misses_on_other_weights_or
     assert json.loads(kept.read_text())["returns"] == pytest.approx(first.returns.tolist())
 
 
+def test_eval_report_reads_the_training_checks_evaluation_from_the_cache(lh1, tmp_path):
+    """The training check leaves the spec's defaults unset and eval_report fills them from the checkpoint's
+    meta (`trained_objects`): one env, so one key; other trained objects are another frame, another key."""
+    import json
+
+    from maptca.eval.cache import evaluation_key
+    from maptca.eval.compare import MethodCheckpoint, evaluate_method
+    from maptca.sim.tasks import TASKS, variant
+    from maptca.train.stages import CheckpointEval
+
+    cache, seeds = tmp_path / "eval_cache", [20_000, 20_001]
+    CheckpointEval(2, seeds[0], 2, num_workers=0, cache_dir=cache).run(lh1.policy, lh1.spec)
+    (kept,) = cache.glob("*.json")
+    kept.write_text(json.dumps({**json.loads(kept.read_text()), "returns": [-7.0, -8.0]}))   # a mark
+    ckpt = MethodCheckpoint("MAP-TCA", tmp_path / "policy.pt", lh1.data.reply, "the smoke LH_demo")
+    meta = {"horizon": lh1.spec.horizon, "objects": list(lh1.data.objects)}
+    _, result, _ = evaluate_method(ckpt, lh1.policy, meta, "lh1", lh1.data.task, lh1.data.objects, seeds, 2, 0,
+                                   progress=False, cache_dir=cache)
+    assert result.returns.tolist() == [-7.0, -8.0] and len(list(cache.glob("*.json"))) == 1
+    # the task's own objects left as () are those objects
+    bare = dataclasses.replace(lh1.spec, objects=())
+    assert lh1.data.objects == TASKS["lh1"].default_objects
+    assert evaluation_key(lh1.policy, bare, seeds, True) == evaluation_key(lh1.policy, lh1.spec, seeds, True)
+    other = dataclasses.replace(lh1.spec, trained_objects=variant("lh1_unseen")[1])
+    assert evaluation_key(lh1.policy, other, seeds, True) != evaluation_key(lh1.policy, lh1.spec, seeds, True)
+
+
 def test_traced_episodes_replay_the_evaluation_of_the_same_seeds(lh1):
     from maptca.eval.rollout import evaluate_policy, trace_episodes
 

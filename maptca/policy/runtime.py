@@ -11,6 +11,7 @@ did, and the demos' closures mean the same posture at run time."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -22,6 +23,7 @@ from maptca.planner.schema import PlannerReply
 from maptca.policy.features import PhaseClock, VAFeatures, pad_progress, unoriented_bodies
 from maptca.sim.env import BimanualEnv, EnvConfig
 from maptca.sim.robot import ARMS
+from maptca.sim.tasks import TASKS
 from maptca.teleop.scripted import ScriptedOperator
 
 
@@ -53,6 +55,13 @@ class PolicyEnvSpec:
         if self.horizon < 1:
             raise ValueError(f"PolicyEnvSpec.horizon must be >= 1; got {self.horizon}")
 
+    def resolved(self) -> "PolicyEnvSpec":
+        """The same env with its defaults spelled out (objects: the task's own; trained_objects: objects), so
+        that two specs of one env are equal: the training check's spec and ``eval_report``'s must give the
+        evaluation cache one key."""
+        objects = self.objects or tuple(TASKS[self.task].default_objects)
+        return dataclasses.replace(self, objects=objects, trained_objects=self.trained_objects or objects)
+
     def __call__(self) -> "PolicyEnv":   # a zero-argument env factory for VectorEnv
         return PolicyEnv(self)
 
@@ -72,7 +81,7 @@ class PolicyEnv(gym.Env):
         self._active: dict[str, str | None] = {}
         bodies = self.env.h.task_bodies
         self.va = VAFeatures(spec.task, len(bodies), spec.horizon, spec.robot_state,
-                             unoriented_bodies(bodies, spec.trained_objects or self.env.objects))
+                             unoriented_bodies(bodies, spec.resolved().trained_objects))
         self.clock = PhaseClock([s.arm for s in self.env.plan])
         self.observation_space = gym.spaces.Dict({
             "va": gym.spaces.Box(-np.inf, np.inf, (self.va.dim,), np.float32),
