@@ -14,7 +14,7 @@ from assets_defs.partitions import variant_partitions
 from assets_defs.planner import _load_reply, lh_plan, r_llm
 from assets_defs.lineage import check_partitions, latest_path
 from assets_defs.resources import Storage
-from maptca.data.dpa import load_lerobot
+from maptca.data.dpa import load_lerobot, read_columns
 from maptca.data.features import REWARD
 from maptca.planner.demo import DPASource, synthesize
 from maptca.planner.lh_demo_io import LH_META, write_lh_demos
@@ -94,8 +94,8 @@ def lh_dataset_check(assets_def, root_of, name: str, what: str):
             if ds.num_episodes != len(kept):
                 problems.append(f"{partition}: {ds.num_episodes} episodes on disk, {len(kept)} successful demos in "
                                 "the metadata")
-            data = ds.hf_dataset.with_format("numpy")
-            ep, r = np.asarray(data["episode_index"]).reshape(-1), np.stack(data[REWARD]).reshape(-1)
+            data = read_columns(ds, "episode_index", REWARD)
+            ep, r = data["episode_index"].reshape(-1), data[REWARD].reshape(-1)
             for e in np.unique(ep):
                 rises, first, last = reward_rises(r[ep == e])
                 if not rises:

@@ -235,6 +235,12 @@ def load_lerobot(root: str | Path, repo_id: str | None = None):
     return LeRobotDataset(repo_id or f"local/{Path(root).name}", root=Path(root))
 
 
+def read_columns(dataset, *names: str) -> dict[str, np.ndarray]:
+    """The named features of every frame of a ``LeRobotDataset``, one array (frames, ...) each, read in one
+    batch: indexing a numpy-formatted ``hf_dataset`` by column formats it row by row (9 s for one LH_demo)."""
+    return dataset.hf_dataset.select_columns(list(names)).with_format("numpy")[:]
+
+
 def load_dpa(root: str | Path, repo_id: str | None = None):
     """The DPA at `root` as a ``LeRobotDataset`` (offline)."""
     meta, _ = read_dpa_meta(root)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from maptca.data.dpa import load_dpa, read_dpa_meta
+from maptca.data.dpa import load_dpa, read_columns, read_dpa_meta
 from maptca.data.features import DONE, NUMERIC, REWARD
 from maptca.sim.robot import ARMS
 from maptca.sim.tasks import PRIMITIVE_ACTIONS
@@ -43,8 +43,8 @@ def check_dpa(root: str | Path, expected_pairs: list[tuple[str, str]] | None = N
     if missing_pairs:
         problems.append(f"no episode of (PA, arm) pair(s) {missing_pairs}")
 
-    data = ds.hf_dataset.with_format("numpy")
-    columns = {k: np.asarray(np.stack(data[k]), dtype=np.float64).reshape(len(data), -1) for k in NUMERIC}
+    data = read_columns(ds, "episode_index", *NUMERIC)
+    columns = {k: np.asarray(data[k], dtype=np.float64).reshape(len(data[k]), -1) for k in NUMERIC}
     for key, x in columns.items():
         bad = ~np.isfinite(x)
         if bad.any():
@@ -71,7 +71,7 @@ def check_dpa(root: str | Path, expected_pairs: list[tuple[str, str]] | None = N
                 worst = _worst(have, want)
                 problems.append(f"stats of {key!r}: stored {stat} does not match the data ({worst})")
 
-    episode = np.asarray(data["episode_index"]).reshape(-1)
+    episode = data["episode_index"].reshape(-1)
     done, reward = columns[DONE][:, 0] > 0.5, columns[REWARD][:, 0]
     ends = np.flatnonzero(np.diff(episode, append=-1) != 0)   # last frame of each episode
     if not np.array_equal(np.flatnonzero(done), ends):

@@ -25,7 +25,7 @@ from typing import Callable, Iterator
 import mujoco
 import numpy as np
 
-from maptca.data.dpa import load_dpa, read_dpa_meta
+from maptca.data.dpa import load_dpa, read_columns, read_dpa_meta
 from maptca.data.features import ACTION_TASK_SPACE, OBS_ENV_STATE, OBS_STATE
 from maptca.planner.reward import RewardLLM, to_pa_steps
 from maptca.planner.schema import PlannerReply
@@ -66,11 +66,10 @@ class DPASource:
     @classmethod
     def load(cls, root: str | Path) -> "DPASource":
         _, rows = read_dpa_meta(root)
-        data = load_dpa(root).hf_dataset.with_format("numpy")
-        ep = np.asarray(data["episode_index"]).reshape(-1)
+        data = read_columns(load_dpa(root), "episode_index", OBS_STATE, OBS_ENV_STATE, ACTION_TASK_SPACE)
+        ep = data["episode_index"].reshape(-1)
         start = {int(e): int(np.flatnonzero(ep == e)[0]) for e in np.unique(ep)}
-        return cls(rows, np.stack(data[OBS_STATE]), np.stack(data[OBS_ENV_STATE]), np.stack(data[ACTION_TASK_SPACE]),
-                   start)
+        return cls(rows, data[OBS_STATE], data[OBS_ENV_STATE], data[ACTION_TASK_SPACE], start)
 
     def frames(self, episode: int, length: int) -> slice:
         return slice(self.start[episode], self.start[episode] + length)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from maptca.data.dpa import load_lerobot
+from maptca.data.dpa import load_lerobot, read_columns
 from maptca.data.features import ACTION_TASK_SPACE, OBS_ENV_STATE, OBS_STATE
 from maptca.planner.lh_demo_io import LH_META, PLAN_PROGRESS, REWARD_NOW, TARGET_POSE
 from maptca.policy.action import PER_ARM, pose_action
@@ -103,11 +103,12 @@ def load_lh_demo(root: str | Path, task: str, horizon: int, steps: Sequence, rob
     """Every episode of the LH_demo dataset at `root`, featurised for the policy (VA time scale `horizon`;
     `steps`: the plan's steps, `PlanStep`s; actions relabelled by `relabel_goals` with `goal_pas` and `pause_pas`)."""
     dataset = load_lerobot(root)
-    data = dataset.hf_dataset.with_format("numpy")
-    ep = np.asarray(data["episode_index"]).reshape(-1)
-    state, env_state = np.stack(data[OBS_STATE]), np.stack(data[OBS_ENV_STATE])
-    progress, r_now = np.stack(data[PLAN_PROGRESS]), np.stack(data[REWARD_NOW]).reshape(-1)
-    command, target = np.stack(data[ACTION_TASK_SPACE]), np.stack(data[TARGET_POSE]).reshape(-1, 2, 7)
+    data = read_columns(dataset, "episode_index", OBS_STATE, OBS_ENV_STATE, PLAN_PROGRESS, REWARD_NOW,
+                        ACTION_TASK_SPACE, TARGET_POSE)
+    ep = data["episode_index"].reshape(-1)
+    state, env_state = data[OBS_STATE], data[OBS_ENV_STATE]
+    progress, r_now = data[PLAN_PROGRESS], data[REWARD_NOW].reshape(-1)
+    command, target = data[ACTION_TASK_SPACE], data[TARGET_POSE].reshape(-1, 2, 7)
     action = pose_action(target, command[:, [6, 13]])
     bodies = [n.split(".")[0] for n in dataset.meta.features[OBS_ENV_STATE]["names"][::7]]   # "obj_a.x", ...
     objects = json.loads((Path(root) / LH_META).read_text()).get("objects") or TASKS[task].default_objects

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
-from maptca.data.dpa import load_dpa, read_dpa_meta
+from maptca.data.dpa import load_dpa, read_columns, read_dpa_meta
 from maptca.data.features import OBS_ENV_STATE, OBS_STATE, REWARD
 from maptca.sim.robot import ARMS, NUM_ACTUATORS
 from maptca.viz.kinematics import RobotKinematics, atomic_recording
@@ -46,11 +46,9 @@ def write_dpa_recording(dataset_root: str | Path, out_path: str | Path, per_pa: 
     out_path = Path(out_path).resolve()
     _, rows = read_dpa_meta(dataset_root)
     chosen = select_episodes(rows, per_pa)
-    data = load_dpa(dataset_root).hf_dataset.with_format("numpy")
-    episode_of = np.asarray(data["episode_index"]).reshape(-1)
-    state = np.stack(data[OBS_STATE])
-    env_state = np.stack(data[OBS_ENV_STATE])
-    reward = np.stack(data[REWARD]).reshape(-1)
+    data = read_columns(load_dpa(dataset_root), "episode_index", OBS_STATE, OBS_ENV_STATE, REWARD)
+    episode_of = data["episode_index"].reshape(-1)
+    state, env_state, reward = data[OBS_STATE], data[OBS_ENV_STATE], data[REWARD].reshape(-1)
 
     kin: dict[str, RobotKinematics] = {}
     step = 0
