@@ -67,6 +67,9 @@ class BCCheckpointConfig(_TrainingConfig):
     batch_size: int = Field(default=256, ge=1)
     lr: float = Field(default=3e-4, gt=0)
     obs_noise: float = Field(default=0.3, ge=0, description="VA input noise, in feature stds")
+    ema_decay: float = Field(default=0.99, ge=0, lt=1, description="the checkpoint is the exponential moving average "
+                             "of the weights over the steps with this decay (about the last 1/(1-decay) steps; 0: "
+                             "the last step's weights)")
     val_fraction: float = Field(default=0.2, ge=0, lt=1, description="held-out share of the LH demos")
     horizon_factor: float = Field(default=1.5, ge=1, description="episode horizon = this x the longest LH demo")
     window: int = Field(default=4, ge=1, description="VA frames the LH context encoder sees")
@@ -107,7 +110,7 @@ def bc_settings(config: BCCheckpointConfig, **sizes):
     from maptca.train.bc import BCConfig
 
     bc = BCConfig(epochs=config.epochs, batch_size=config.batch_size, lr=config.lr, obs_noise=config.obs_noise,
-                  seed=config.seed, device=config.device, threads=config.threads)
+                  ema_decay=config.ema_decay, seed=config.seed, device=config.device, threads=config.threads)
     return bc, {"window": config.window, "d_model": config.d_model, "n_heads": config.n_heads,
                 "lh_layers": config.lh_layers, **sizes}
 

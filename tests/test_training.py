@@ -139,14 +139,15 @@ def test_build_policy_draws_the_same_initial_weights_from_the_same_seed_and_leav
     assert any(not torch.equal(a[k], c[k]) for k in a if a[k].is_floating_point())
 
 
-def test_bc_resumed_after_an_interruption_equals_the_uninterrupted_run(lh1, tmp_path):
+@pytest.mark.parametrize("ema_decay", [0.0, 0.9])
+def test_bc_resumed_after_an_interruption_equals_the_uninterrupted_run(lh1, tmp_path, ema_decay):
     assert len(lh1.episodes) == 2 and lh1.policy.plan_steps == len(lh1.data.reply.steps)
     # BC's input noise perturbs the measured poses, not the time and the phase clocks (the last 3 of lh1's 17)
     assert lh1.policy.va_noise_mask.tolist() == [1.0] * 14 + [0.0] * 3
     W, S = lh1.policy.config.window, lh1.policy.config.max_plan_steps
     train, val = to_samples(lh1.episodes[:1], W, S), to_samples(lh1.episodes[1:], W, S)
     # obs noise on: the resumed run must also continue the random generator
-    cfg = BCConfig(epochs=3, batch_size=64, obs_noise=0.2, threads=1)
+    cfg = BCConfig(epochs=3, batch_size=64, obs_noise=0.2, threads=1, ema_decay=ema_decay)
 
     full = copy.deepcopy(lh1.policy)
     ref = train_bc(full, train, val, cfg, tmp_path / "full.pt", "run-a")
@@ -167,6 +168,39 @@ def test_bc_resumed_after_an_interruption_equals_the_uninterrupted_run(lh1, tmp_
     _assert_same_state(resumed.state_dict(), full.state_dict())
     # and the weights did move
     assert any(not torch.equal(v, lh1.policy.state_dict()[k]) for k, v in full.state_dict().items())
+
+
+def test_bc_keeps_the_moving_average_of_its_weights(lh1, tmp_path, monkeypatch):
+    """With `ema_decay` the kept policy is the average of the weights after each step, w_ema <- d w_ema + (1 - d) w
+    (the first step's weights to begin with), recomputed here step by step from a run that stops after each."""
+    W, S = lh1.policy.config.window, lh1.policy.config.max_plan_steps
+    train = to_samples(lh1.episodes, W, S)
+    steps_per_epoch = math.ceil(len(train) / 256)
+    cfg = BCConfig(epochs=2, batch_size=256, obs_noise=0.0, threads=1, ema_decay=0.8)
+    averaged = copy.deepcopy(lh1.policy)
+    train_bc(averaged, train, train.take(slice(0, 0)), cfg, tmp_path / "ema.pt", "ema")
+    # the same run without the average, its weights taken after every optimizer step
+    plain = copy.deepcopy(lh1.policy)
+    seen = []
+    real_step = torch.optim.AdamW.step
+
+    def step_and_keep(self, *a, **k):
+        out = real_step(self, *a, **k)
+        seen.append({n: p.detach().clone() for n, p in plain.named_parameters()})
+        return out
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", step_and_keep)
+    train_bc(plain, train, train.take(slice(0, 0)), dataclasses.replace(cfg, ema_decay=0.0), tmp_path / "p.pt", "p")
+    monkeypatch.undo()
+    assert len(seen) == 2 * steps_per_epoch >= 2
+    expect = dict(seen[0])
+    for w in seen[1:]:
+        expect = {n: 0.8 * expect[n] + 0.2 * w[n] for n in expect}
+    got = dict(averaged.named_parameters())
+    for n, v in expect.items():
+        if n != "log_std":   # set from the residuals afterwards, in both runs
+            torch.testing.assert_close(got[n].detach(), v, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(got["head.1.bias"], dict(plain.named_parameters())["head.1.bias"])
 
 
 # --- DA-PPO -----------------------------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm import tqdm
 
 from maptca.policy.tca import TCAPolicy
@@ -36,6 +37,8 @@ class BCConfig:
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
     obs_noise: float = 0.3     # Gaussian noise on physical VA inputs, in units of each feature's std (robust to drift)
+    ema_decay: float = 0.0     # the policy kept is an exponential moving average of the weights over the steps
+                               # with this decay (0: the last step's weights)
     seed: int = 0
     device: str = "cpu"
     threads: int = 1    # torch threads (2 is ~25% faster on an idle 2-core machine, several times slower on a busy one)
@@ -50,6 +53,8 @@ class BCConfig:
         for name in ("weight_decay", "obs_noise"):
             if getattr(self, name) < 0:
                 raise ValueError(f"BCConfig.{name} must be >= 0; got {getattr(self, name)!r}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"BCConfig.ema_decay must be in [0, 1); got {self.ema_decay!r}")
 
 
 @dataclass
@@ -106,11 +111,16 @@ def _train_bc(policy, train, val, config, state_path, key, metrics, on_epoch_end
     train_d, val_d = train.to(device), val.to(device)
     opt = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     gen = torch.Generator().manual_seed(config.seed)
+    ema = (AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay))
+           if config.ema_decay else None)
+    kept = ema.module if ema is not None else policy   # what is validated and returned
     result = BCResult()
     start = 0
     state = resume_state(state_path, key)
     if state is not None:
         restore_training(state, policy, opt, gen)
+        if ema is not None:
+            ema.load_state_dict(state["ema"])
         result.history = state["history"]
         start = result.resumed_from_epoch = state["epoch"]
         log.info("BC resumes after epoch %d from %s", start, state_path)
@@ -131,17 +141,22 @@ def _train_bc(policy, train, val, config, state_path, key, metrics, on_epoch_end
             loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), config.grad_clip)
             opt.step()
+            if ema is not None:
+                ema.update_parameters(policy)
             total += float(loss.detach()) * len(b)
             n += len(b)
-        row = {"epoch": epoch + 1, "losses/bc_train_loss": total / n, "losses/bc_val_loss": evaluate_loss(policy, val_d),
+        row = {"epoch": epoch + 1, "losses/bc_train_loss": total / n, "losses/bc_val_loss": evaluate_loss(kept, val_d),
                "initial_train_loss": first_loss}
         result.history.append(row)
         save_atomic({"run_key": key, "epoch": epoch + 1, "policy": policy.state_dict(), "optimizer": opt.state_dict(),
-                     "rng": rng_state(gen), "history": result.history}, state_path)
+                     "rng": rng_state(gen), "history": result.history,
+                     **({"ema": ema.state_dict()} if ema is not None else {})}, state_path)
         if metrics is not None:
             metrics({k: v for k, v in row.items() if k.startswith("losses/")}, epoch + 1)
         if on_epoch_end is not None:
             on_epoch_end(epoch + 1)
+    if ema is not None:
+        policy.load_state_dict(ema.module.state_dict())
     set_exploration_from_residuals(policy, train_d)
     return result
 
