@@ -2,9 +2,9 @@
 never evaluated twice on the same episodes: `make run` evaluates MAP-TCA's DA-PPO checkpoint once, in its
 training asset's check, and ``eval_report`` reads that result when it asks for the same seeds.
 
-The key is a sha256 of the policy's weights and sizes, the env spec with its defaults resolved (task, objects, plan and reward, horizon),
-the seeds, the action mode (mean or sampled), the torch device type, and the source of the whole ``maptca``
-package plus the robot models: any code change is a miss, never a stale hit.
+The key is a sha256 of the policy's weights and sizes, the env spec with its defaults resolved (task, objects,
+plan and reward, horizon), the seeds, the action mode (mean or sampled), the torch device type, and the source
+of the whole ``maptca`` package plus the robot models: any code change is a miss, never a stale hit.
 """
 
 from __future__ import annotations
@@ -49,8 +49,9 @@ def policy_digest(policy: TCAPolicy) -> str:
 
 def evaluation_key(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int], deterministic: bool) -> str:
     device = next(policy.parameters()).device.type
-    blob = json.dumps({"policy": policy_digest(policy), "spec": asdict(spec.resolved()), "seeds": [int(s) for s in seeds],
-                       "deterministic": deterministic, "device": device, "source": source_digest()}, sort_keys=True)
+    blob = json.dumps({"policy": policy_digest(policy), "spec": asdict(spec.resolved()),
+                       "seeds": [int(s) for s in seeds], "deterministic": deterministic, "device": device,
+                       "source": source_digest()}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:32]
 
 

@@ -59,7 +59,7 @@ class PolicyEnvSpec:
         """The same env with its defaults spelled out (objects: the task's own; trained_objects: objects), so
         that two specs of one env are equal: the training check's spec and ``eval_report``'s must give the
         evaluation cache one key."""
-        objects = self.objects or tuple(TASKS[self.task].default_objects)
+        objects = TASKS[self.task].scene_objects(self.objects)
         return dataclasses.replace(self, objects=objects, trained_objects=self.trained_objects or objects)
 
     def __call__(self) -> "PolicyEnv":   # a zero-argument env factory for VectorEnv

@@ -96,7 +96,7 @@ class BimanualEnv(gym.Env):
         config = replace(config or EnvConfig(), **overrides) if overrides else (config or EnvConfig())
         self.config = config
         self.spec_task = TASKS[config.task]
-        self.objects = config.objects or self.spec_task.default_objects
+        self.objects = self.spec_task.scene_objects(config.objects)
         self.model = compile_scene(config.task, self.objects)
         self.data = mujoco.MjData(self.model)
         self.h = SceneHandles.from_model(self.model)

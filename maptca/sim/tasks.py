@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from maptca.sim.objects import SEEN, UNSEEN
@@ -32,6 +33,10 @@ class TaskSpec:
     default_objects: tuple[str, ...]
     slot_arms: tuple[str, ...]
     fixtures: tuple[str, ...] = field(default_factory=tuple)
+
+    def scene_objects(self, objects: Sequence[str] = ()) -> tuple[str, ...]:
+        """The slot objects of a scene of this task: `objects`, or () for the task's own."""
+        return tuple(objects) or self.default_objects
 
 
 TASKS: dict[str, TaskSpec] = {

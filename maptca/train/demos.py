@@ -111,7 +111,7 @@ def load_lh_demo(root: str | Path, task: str, horizon: int, steps: Sequence, rob
     command, target = data[ACTION_TASK_SPACE], data[TARGET_POSE].reshape(-1, 2, 7)
     action = pose_action(target, command[:, [6, 13]])
     bodies = [n.split(".")[0] for n in dataset.meta.features[OBS_ENV_STATE]["names"][::7]]   # "obj_a.x", ...
-    objects = json.loads((Path(root) / LH_META).read_text()).get("objects") or TASKS[task].default_objects
+    objects = TASKS[task].scene_objects(json.loads((Path(root) / LH_META).read_text()).get("objects") or ())
     va = VAFeatures(task, len(bodies), horizon, robot_state, unoriented_bodies(bodies, objects))
     step_arms = [s.arm for s in steps]
     out = []
