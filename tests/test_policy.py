@@ -301,7 +301,7 @@ def test_pose_action_then_command_reproduces_the_deltas():
     env.close()
 
 
-def test_relabel_goals_aims_lift_and_move_frames_at_the_steps_end_and_keeps_the_rest():
+def test_relabel_goals_aims_lift_and_move_frames_where_the_target_comes_to_rest_and_keeps_the_rest():
     from types import SimpleNamespace
 
     from maptca.train.demos import relabel_goals
@@ -318,19 +318,22 @@ def test_relabel_goals_aims_lift_and_move_frames_at_the_steps_end_and_keeps_the_
             if row is not None:
                 progress[t, row, 1] = 1.0
     action = np.arange(T * ACTION_DIM, dtype=np.float32).reshape(T, ACTION_DIM)
+    # the left target pauses on frames 3 (the lift's end) and 7: the move latched on frame 6, a frame before
+    # the hand came to rest; the right target never pauses (its last frame counts as one)
+    action[:, :3] = np.array([0, 1, 2, 3, 3, 4, 5, 6, 6], np.float32)[:, None] / 100
     out = relabel_goals(action, progress, steps)
     pose_l, pose_r = slice(0, PER_ARM - 1), slice(PER_ARM, 2 * PER_ARM - 1)
-    expected_left = [0, 1, 3, 3, 6, 6, 6, 7, 8]     # lift frames -> frame 3's target, move frames -> frame 6's
+    expected_left = [0, 1, 3, 3, 7, 7, 7, 7, 8]     # lift frames -> frame 3's target, move frames -> frame 7's
     expected_right = [0, 1, 2, 3, 4, 8, 8, 8, 8]
     for t in range(T):
         np.testing.assert_array_equal(out[t, pose_l], action[expected_left[t], pose_l])
         np.testing.assert_array_equal(out[t, pose_r], action[expected_right[t], pose_r])
     # closures are never relabelled, and nothing changes without goal PAs
     np.testing.assert_array_equal(out[:, [PER_ARM - 1, 2 * PER_ARM - 1]], action[:, [PER_ARM - 1, 2 * PER_ARM - 1]])
-    np.testing.assert_array_equal(relabel_goals(action, progress, steps, goal_pas=()), action)
+    np.testing.assert_array_equal(relabel_goals(action, progress, steps, goal_pas=(), pause_pas=()), action)
 
 
-def test_relabel_goals_aims_release_frames_at_the_next_pause_of_the_target():
+def test_relabel_goals_aims_release_frames_at_the_bottom_pause_then_at_the_next_pause():
     from types import SimpleNamespace
 
     from maptca.train.demos import relabel_goals
@@ -345,7 +348,8 @@ def test_relabel_goals_aims_release_frames_at_the_next_pause_of_the_target():
     action[:, 2] = action[:, PER_ARM + 2] = z
     action[:, PER_ARM - 1] = np.linspace(1, 0, T)          # the closure opens
     out = relabel_goals(action, progress, steps)
-    np.testing.assert_allclose(out[:, 2], z[[0, 3, 3, 3, 5, 5]])   # lowering frames aim at the bottom pause
+    np.testing.assert_allclose(out[:, 2], z[[3, 3, 3, 3, 5, 5]])   # the pause above and the lowering aim at the
+    #                                                               bottom pause, the rise at the last frame
     np.testing.assert_array_equal(out[:, PER_ARM - 1], action[:, PER_ARM - 1])   # closure kept
     np.testing.assert_array_equal(out[:, PER_ARM:], action[:, PER_ARM:])        # a hold keeps its path
     np.testing.assert_array_equal(relabel_goals(action, progress, steps, pause_pas=()), action)

@@ -51,20 +51,23 @@ class Samples:
         return Samples(*(t.to(device) for t in (self.va, self.progress, self.r_now, self.action)))
 
 
-# Plan steps whose demo frames are labelled with the target pose the step ends at, not the layer's target of that
-# frame: a lift or a move is a place to reach, and its path through free space does not matter. The frame's own
-# target sits about a centimetre ahead of the hand, so a cloned policy that is slightly off learns "target =
-# about here" and stops short (of the bowl: the move then fails); aiming at the step's end keeps it going. A
-# grasp keeps its path (the approach from above; releases: PAUSE_PAS). Measured on the default preset's BC
-# (README): average PA success lh1 0.43 -> 0.58, lh4 0.25 -> 0.42.
+# Plan steps whose demo frames are labelled with the target pose where the arm's target comes to rest after the
+# step, not the layer's target of that frame: a lift or a move is a place to reach, and its path through free
+# space does not matter. The frame's own target sits about a centimetre ahead of the hand, so a cloned policy
+# that is slightly off learns "target = about here" and stops short (of the bowl: the move then fails). Nor is
+# the step's last frame the place: the step latches the moment its predicate holds (a lift at the height
+# threshold, a move at the edge of the region), while the demonstrator's hand went on 3-4 cm before it stopped,
+# and a policy aiming at the threshold ends on either side of it. A grasp keeps its path (the approach from
+# above; releases: PAUSE_PAS). Measured on the default preset's BC (README).
 GOAL_PAS = ("lift", "move")
 
 
-# Plan steps whose frames are labelled with the target pose of the next frame at which the demo's target pauses
-# (a keyframe, as in keyframe-based imitation): a release lowers the object, pauses while the hand opens, and
-# rises. Its frame's own target leads the hand by a centimetre, and the cloned policy lowered about 2 cm too
-# little, opened half-way and dragged the object out of the bowl (README); aiming each frame at the pause where
-# the hand opens takes the object down to the bowl before it lets go.
+# Plan steps whose frames are labelled with keyframes of the demo's target (as in keyframe-based imitation): a
+# release pauses above the container, lowers the object, pauses while the hand opens, and rises. Every frame up to
+# the lowest pause aims at it, the frames after it at the next pause (`_release_keyframes`). With the frame's own
+# target (a centimetre ahead of the hand) the cloned policy lowered about 2 cm too little, opened half-way and
+# dragged the object out of the bowl; with the next pause, the first frames (the pause above the container) taught
+# "stay here", and in closed loop the hand waited there for the demos' time of day to lower, drifting off (README).
 PAUSE_PAS = ("release",)
 PAUSE_TOL = 5e-4   # m per frame: a target that moves less than this is pausing
 
@@ -76,24 +79,37 @@ def _next_pause(pos: np.ndarray) -> np.ndarray:
     return pauses[np.searchsorted(pauses, np.arange(len(pos)))]   # the last frame always counts as a pause
 
 
+def _release_keyframes(pos: np.ndarray) -> np.ndarray:
+    """For each frame of a release's target positions (n, 3), the frame it aims at: the lowest pause (where the
+    hand opens) for every frame up to it, then the next pause (`_next_pause`)."""
+    idx = _next_pause(pos)
+    pauses = np.unique(idx)
+    bottom = pauses[np.argmin(pos[pauses, 2])]
+    idx[:bottom] = bottom
+    return idx
+
+
 def relabel_goals(action: np.ndarray, progress: np.ndarray, steps: Sequence, goal_pas: Sequence[str] = GOAL_PAS,
                   pause_pas: Sequence[str] = PAUSE_PAS) -> np.ndarray:
     """One episode's actions (T, 20) with, per arm, the target pose (not the closure) relabelled on the frames of
-    its active steps: on a `goal_pas` step, every frame aims at the target of the step's last frame; on a
-    `pause_pas` step, at the target of the next frame where the target pauses (`_next_pause`). `progress`
+    its active steps: on a `goal_pas` step, every frame aims at the target where the arm's target first comes to
+    rest at or after the step's last frame (`_next_pause` over the episode); on a
+    `pause_pas` step, at the lowest pause of the target, then its next pause (`_release_keyframes`). `progress`
     (T, S, 3) says which step is active (`active_row`); `steps`: the plan steps (`.arm`, `.pa`)."""
     out = action.copy()
     rows = arm_rows([s.arm for s in steps])
     for k, arm in enumerate(ARMS):
         pose = slice(k * PER_ARM, k * PER_ARM + PER_ARM - 1)
+        rest = _next_pause(action[:, pose.start:pose.start + 3])   # where the arm's target next comes to rest
         start = 0
         for row, run in groupby(active_row(p, rows[arm]) for p in progress):   # runs of one active step
             end = start + len(list(run))
             pa = steps[row].pa if row is not None else None
             if pa in goal_pas:
-                out[start:end, pose] = action[end - 1, pose]
+                out[start:end, pose] = action[rest[end - 1], pose]
             elif pa in pause_pas:
-                out[start:end, pose] = action[start + _next_pause(action[start:end, pose.start:pose.start + 3]), pose]
+                keyframes = _release_keyframes(action[start:end, pose.start:pose.start + 3])
+                out[start:end, pose] = action[start + keyframes, pose]
             start = end
     return out
 
