@@ -100,7 +100,8 @@ def relabel_goals(action: np.ndarray, progress: np.ndarray, steps: Sequence, goa
     rows = arm_rows([s.arm for s in steps])
     for k, arm in enumerate(ARMS):
         pose = slice(k * PER_ARM, k * PER_ARM + PER_ARM - 1)
-        rest = _next_pause(action[:, pose.start:pose.start + 3])   # where the arm's target next comes to rest
+        pos = action[:, pose.start:pose.start + 3]   # the arm's target positions
+        rest = _next_pause(pos)                      # where the arm's target next comes to rest
         start = 0
         for row, run in groupby(active_row(p, rows[arm]) for p in progress):   # runs of one active step
             end = start + len(list(run))
@@ -108,8 +109,7 @@ def relabel_goals(action: np.ndarray, progress: np.ndarray, steps: Sequence, goa
             if pa in goal_pas:
                 out[start:end, pose] = action[rest[end - 1], pose]
             elif pa in pause_pas:
-                keyframes = _release_keyframes(action[start:end, pose.start:pose.start + 3])
-                out[start:end, pose] = action[start + keyframes, pose]
+                out[start:end, pose] = action[start + _release_keyframes(pos[start:end]), pose]
             start = end
     return out
 
