@@ -72,18 +72,24 @@ PAUSE_PAS = ("release",)
 PAUSE_TOL = 5e-4   # m per frame: a target that moves less than this is pausing
 
 
-def _next_pause(pos: np.ndarray) -> np.ndarray:
-    """For each frame of one step's target positions (n, 3), the index of the first frame at or after it where
-    the target pauses (moves less than PAUSE_TOL to the next frame); the step's last frame if it never does."""
-    pauses = np.flatnonzero(np.append(np.linalg.norm(np.diff(pos, axis=0), axis=1) < PAUSE_TOL, True))
-    return pauses[np.searchsorted(pauses, np.arange(len(pos)))]   # the last frame always counts as a pause
+def _pauses(pos: np.ndarray) -> np.ndarray:
+    """The frames of target positions (n, 3) where the target pauses (moves less than PAUSE_TOL to the next
+    frame), in order; the last frame always counts as one."""
+    return np.flatnonzero(np.append(np.linalg.norm(np.diff(pos, axis=0), axis=1) < PAUSE_TOL, True))
+
+
+def _next_pause(pos: np.ndarray, pauses: np.ndarray | None = None) -> np.ndarray:
+    """For each frame of target positions (n, 3), the index of the first frame at or after it where the target
+    pauses (`_pauses`, or the given `pauses` of `pos`); the last frame if it never does."""
+    pauses = _pauses(pos) if pauses is None else pauses
+    return pauses[np.searchsorted(pauses, np.arange(len(pos)))]
 
 
 def _release_keyframes(pos: np.ndarray) -> np.ndarray:
     """For each frame of a release's target positions (n, 3), the frame it aims at: the lowest pause (where the
     hand opens) for every frame up to it, then the next pause (`_next_pause`)."""
-    idx = _next_pause(pos)
-    pauses = np.unique(idx)
+    pauses = _pauses(pos)
+    idx = _next_pause(pos, pauses)
     bottom = pauses[np.argmin(pos[pauses, 2])]
     idx[:bottom] = bottom
     return idx
