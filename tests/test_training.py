@@ -466,38 +466,3 @@ def test_an_episode_cut_by_an_unstable_simulation_is_counted_and_kept_in_the_cac
     assert result.lengths[1] == 3 and result.lengths[0] == lh1.spec.horizon
     kept = load_result(tmp_path, evaluation_key(lh1.policy, spec, seeds, True))
     assert kept.unstable.tolist() == [False, True]
-
-
-# --- recovery demos (roll in with the policy, roll out with the retargeting operator) ---------------------------
-def _first_demo_seed(lh1) -> int:
-    import json
-
-    from maptca.planner.lh_demo_io import LH_META
-
-    meta = json.loads((lh1.data.lh_demo_root / LH_META).read_text())
-    return next(d["seed"] for d in meta["demos"] if d["success"])
-
-
-def test_a_recovery_demo_handed_over_at_the_start_is_the_lh_demo_of_its_seed(lh1, smoke_dpa):
-    """With no roll-in the operator performs the whole plan on the same scene as LH_demo's synthesis: the same
-    VA frames, plan progress and relabelled actions as the stored demo, frame for frame."""
-    from maptca.planner.demo import DPASource
-    from maptca.train.recovery import RecoveryStats, recovery_episode
-
-    stats = RecoveryStats()
-    ep = recovery_episode(lh1.policy, lh1.spec, DPASource.load(smoke_dpa[0]), _first_demo_seed(lh1), 0, stats)
-    ref = lh1.episodes[0]
-    assert ep is not None and stats.kept == 1 and ep.labelled_from == 0
-    assert ep.va.shape == ref.va.shape and ep.action.shape == ref.action.shape
-    np.testing.assert_allclose(ep.va, ref.va, atol=1e-4)
-    np.testing.assert_allclose(ep.progress, ref.progress, atol=1e-4)
-    np.testing.assert_allclose(ep.action, ref.action, atol=1e-4)
-
-
-def test_recovery_config_rejects_bad_handover_ranges():
-    from maptca.train.recovery import RecoveryConfig
-
-    with pytest.raises(ValueError, match="max_handover.*0"):
-        RecoveryConfig(max_handover=0)
-    with pytest.raises(ValueError, match="episodes.*-1"):
-        RecoveryConfig(episodes=-1)

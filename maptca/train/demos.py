@@ -30,7 +30,6 @@ class DemoEpisode:
     r_now: np.ndarray      # (T,) R_LLM(o_t)
     action: np.ndarray     # (T, 20) the policy's actions: target poses and closures (maptca.policy.action)
     noise_mask: np.ndarray | None = None   # (F,) VAFeatures.physical_mask of these frames
-    labelled_from: int = 0   # frames before it have no label (a recovery demo's roll-in by the policy)
 
 
 @dataclass
@@ -151,11 +150,10 @@ def load_lh_demo(root: str | Path, task: str, horizon: int, steps: Sequence, rob
 
 
 def to_samples(episodes: list[DemoEpisode], window: int, max_plan_steps: int) -> Samples:
-    """The labelled frames of `episodes` (from each one's `labelled_from`), windowed over the whole episode."""
-    va = np.concatenate([windows(e.va, window)[e.labelled_from:] for e in episodes])
-    progress = np.concatenate([pad_progress(e.progress[e.labelled_from:], max_plan_steps) for e in episodes])
-    r_now = np.concatenate([e.r_now[e.labelled_from:] for e in episodes]).astype(np.float32)
-    action = np.concatenate([e.action[e.labelled_from:] for e in episodes])
+    va = np.concatenate([windows(e.va, window) for e in episodes])
+    progress = np.concatenate([pad_progress(e.progress, max_plan_steps) for e in episodes])
+    r_now = np.concatenate([e.r_now for e in episodes]).astype(np.float32)
+    action = np.concatenate([e.action for e in episodes])
     return Samples(*(torch.from_numpy(np.ascontiguousarray(x)) for x in (va, progress, r_now, action)))
 
 
