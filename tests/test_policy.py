@@ -333,6 +333,27 @@ def test_relabel_goals_aims_lift_and_move_frames_where_the_target_comes_to_rest_
     np.testing.assert_array_equal(relabel_goals(action, progress, steps, goal_pas=(), pause_pas=()), action)
 
 
+def test_relabel_goals_aims_a_tilts_frames_at_its_end_pose_orientation_included():
+    from types import SimpleNamespace
+
+    from maptca.train.demos import relabel_goals
+
+    steps = [SimpleNamespace(arm="right", pa=p) for p in ("grasp", "tilt", "hold")]
+    rows = [0, 0, 1, 1, 1, 2, 2]   # the right arm's active step per frame; the left arm has none
+    T = len(rows)
+    progress = np.zeros((T, len(steps), 3))
+    progress[np.arange(T), rows, 1] = 1.0
+    action = np.arange(T * ACTION_DIM, dtype=np.float32).reshape(T, ACTION_DIM) / 1000
+    # the right target turns and rises during the tilt, and stops on frame 4, its last; the hold keeps still
+    action[:, PER_ARM:PER_ARM + 3] = np.array([0, 0, 1, 2, 3, 3, 3], np.float32)[:, None] / 100
+    out = relabel_goals(action, progress, steps)
+    pose = slice(PER_ARM, 2 * PER_ARM - 1)   # position and both rotation columns
+    for t in (2, 3, 4):
+        np.testing.assert_array_equal(out[t, pose], action[4, pose])
+    np.testing.assert_array_equal(out[[0, 1, 5, 6]], action[[0, 1, 5, 6]])   # grasp and hold keep their own
+    np.testing.assert_array_equal(out[:, 2 * PER_ARM - 1], action[:, 2 * PER_ARM - 1])   # the closure too
+
+
 def test_relabel_goals_aims_release_frames_at_the_bottom_pause_then_at_the_next_pause():
     from types import SimpleNamespace
 

@@ -57,9 +57,11 @@ class Samples:
 # that is slightly off learns "target = about here" and stops short (of the bowl: the move then fails). Nor is
 # the step's last frame the place: the step latches the moment its predicate holds (a lift at the height
 # threshold, a move at the edge of the region), while the demonstrator's hand went on 3-4 cm before it stopped,
-# and a policy aiming at the threshold ends on either side of it. A grasp keeps its path (the approach from
-# above; releases: PAUSE_PAS). Measured on the default preset's BC (README).
-GOAL_PAS = ("lift", "move")
+# and a policy aiming at the threshold ends on either side of it. A tilt is a pose to reach as well: labelled with
+# the next small turn of each frame, the cloned hand stopped turning part-way and poured in 2 of 25 lh3 episodes,
+# in 6 with the tilt's end pose as the label (the label covers the orientation too). A grasp keeps its path (the
+# approach from above; releases: PAUSE_PAS). Measured on the default preset's BC (README).
+GOAL_PAS = ("lift", "move", "tilt")
 
 
 # Plan steps whose frames are labelled with keyframes of the demo's target (as in keyframe-based imitation): a
