@@ -5,7 +5,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install run test bench dev mlflow-ui ui clean-venv llamacpp
 
-$(STAMP): pyproject.toml requirements.txt scripts/install.sh
+$(STAMP): pyproject.toml requirements.txt constraints.txt scripts/install.sh
 	bash scripts/install.sh $(VENV)
 	touch $(STAMP)
 
