@@ -13,7 +13,7 @@ from assets_defs.lh_demo import LHDemoConfig, collect_demos_until, lh_dataset_ch
 from assets_defs.partitions import task_partitions
 from assets_defs.resources import Storage
 from assets_defs.training import (BC_MODULES, DAPPO_MODULES, BCCheckpointConfig, DAPPOCheckpointConfig,
-                                  bc_settings, checkpoint_eval, policy_file_check, ppo_settings,
+                                  bc_settings, checkpoint_eval, dagger_settings, policy_file_check, ppo_settings,
                                   training_metadata, training_tags)
 from maptca.sim.tasks import TASKS
 
@@ -81,8 +81,8 @@ def _train_baseline(context: AssetExecutionContext, config: BaselineCheckpointCo
     bc_summary = run_bc_stage(data, sizes, bc, config.bc.val_fraction, bc_out, storage.path("work", asset_name, task, "bc"),
                               tracker, training_tags(context, f"{method}/bc", BASELINE_CODE_VERSION),
                               checkpoint_eval(config.bc, storage), Embedder(),
-                              on_epoch_end=lambda e: context.log.info(f"{method} BC epoch {e}/{config.bc.epochs}"),
-                              run_name=f"{asset_name}/bc")
+                              on_epoch_end=lambda e: context.log.info(f"{method} BC epoch {e}/{config.bc.epochs * (config.bc.dagger_rounds + 1)}"),
+                              run_name=f"{asset_name}/bc", dagger=dagger_settings(config.bc))
     summary = run_dappo_stage(data, bc_out, ppo_settings(config.dappo), out,
                               storage.path("work", asset_name, task, "dappo"), tracker,
                               training_tags(context, method, BASELINE_CODE_VERSION),

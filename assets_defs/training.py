@@ -21,7 +21,7 @@ from maptca.sim.tasks import variant
 POLICY_MODULES = ("maptca.policy.tca", "maptca.policy.config", "maptca.policy.features", "maptca.policy.action",
                   "maptca.policy.runtime", "maptca.train.demos", "maptca.train.build", "maptca.train.losses",
                   "maptca.train.checkpoint", "maptca.train.stages", "maptca.eval.rollout", "maptca.tracking")
-BC_MODULES = (*POLICY_MODULES, "maptca.train.bc")
+BC_MODULES = (*POLICY_MODULES, "maptca.train.bc", "maptca.train.dagger", "maptca.sim.vector")
 DAPPO_MODULES = (*POLICY_MODULES, "maptca.train.dappo", "maptca.sim.vector")
 BC_CODE_VERSION = code_version_of(*BC_MODULES)
 DAPPO_CODE_VERSION = code_version_of(*DAPPO_MODULES)
@@ -76,6 +76,14 @@ class BCCheckpointConfig(_TrainingConfig):
     d_model: int = Field(default=64, ge=8)
     n_heads: int = Field(default=4, ge=1)
     lh_layers: int = Field(default=1, ge=1, description="self-attention layers of the LH context encoder")
+    dagger_rounds: int = Field(default=0, ge=0, description="rounds of keypose-oracle corrections after BC "
+                               "(DAgger: the policy drives new scenes, lifts, moves and releases are labelled with "
+                               "the demos' rest pose for the step; 0: plain BC)")
+    dagger_episodes: int = Field(default=48, ge=1, description="scenes the policy drives per DAgger round")
+    dagger_envs: int = Field(default=24, ge=1, description="parallel envs of the DAgger rollouts")
+    dagger_stride: int = Field(default=2, ge=1, description="every n-th labelled frame is kept")
+    dagger_demo_repeat: int = Field(default=2, ge=1, description="times each demo sample counts in the retraining "
+                                    "set (the oracle labels no grasp: the demos keep their share)")
 
 
 class DAPPOCheckpointConfig(_TrainingConfig):
@@ -113,6 +121,14 @@ def bc_settings(config: BCCheckpointConfig, **sizes):
                   ema_decay=config.ema_decay, seed=config.seed, device=config.device, threads=config.threads)
     return bc, {"window": config.window, "d_model": config.d_model, "n_heads": config.n_heads,
                 "lh_layers": config.lh_layers, **sizes}
+
+
+def dagger_settings(config: BCCheckpointConfig):
+    """The library's DAggerConfig of a BC config section."""
+    from maptca.train.dagger import DAggerConfig
+
+    return DAggerConfig(rounds=config.dagger_rounds, episodes=config.dagger_episodes, num_envs=config.dagger_envs,
+                        stride=config.dagger_stride, demo_repeat=config.dagger_demo_repeat)
 
 
 def ppo_settings(config: DAPPOCheckpointConfig):
@@ -174,7 +190,8 @@ def bc_checkpoint(context: AssetExecutionContext, config: BCCheckpointConfig, st
     summary = run_bc_stage(data, sizes, bc, config.val_fraction, out, storage.path("work", "bc_checkpoint", partition),
                            storage.tracker(partition), training_tags(context, "MAP-TCA/bc", BC_CODE_VERSION),
                            checkpoint_eval(config, storage), Embedder(),
-                           on_epoch_end=lambda e: context.log.info(f"BC epoch {e}/{config.epochs}"))
+                           on_epoch_end=lambda e: context.log.info(f"BC epoch {e}/{config.epochs * (config.dagger_rounds + 1)}"),
+                           dagger=dagger_settings(config))
     context.log.info(f"BC {partition}: val loss {summary['final']['losses/bc_val_loss']:.4f}, "
                      f"PA success {summary['eval']['average_pa_success']:.2f}")
     return MaterializeResult(metadata=training_metadata(summary, out))

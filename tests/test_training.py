@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import shutil
 from types import SimpleNamespace
 
 import numpy as np
@@ -466,3 +467,142 @@ def test_an_episode_cut_by_an_unstable_simulation_is_counted_and_kept_in_the_cac
     assert result.lengths[1] == 3 and result.lengths[0] == lh1.spec.horizon
     kept = load_result(tmp_path, evaluation_key(lh1.policy, spec, seeds, True))
     assert kept.unstable.tolist() == [False, True]
+
+
+# --- DAgger with the keypose oracle -----------------------------------------------------------------------------
+def _oracle(lh1):
+    from maptca.planner.reward import to_pa_steps
+    from maptca.train.dagger import KeyposeOracle
+    from maptca.train.demos import body_names
+
+    steps = to_pa_steps(lh1.data.reply)
+    return steps, KeyposeOracle.fit(lh1.episodes, steps, body_names(lh1.data.lh_demo_root))
+
+
+def test_keypose_oracle_gives_back_the_demos_rest_pose_and_opens_where_the_demos_opened(lh1):
+    from maptca.policy.features import active_row
+    from maptca.train.dagger import ORACLE_PAS
+
+    steps, oracle = _oracle(lh1)
+    assert sorted(oracle.labels) == [i for i, s in enumerate(steps) if s.pa in ORACLE_PAS]
+    assert {s.pa for s in steps} >= {"lift", "move", "release"}
+    for e in lh1.episodes:
+        for i, lab in oracle.labels.items():
+            arm = steps[i].arm
+            active = np.flatnonzero([active_row(p, oracle.rows[arm]) == i for p in e.progress])
+            t0, k = active[0], lab.arm
+            anchors = {j: oracle.anchor(j, e.va[t0]) for j in oracle.labels}   # (the other arm's: approximate)
+            label = oracle.label(e.va[t0], e.progress[t0], anchors)
+            block = label[10 * k:10 * k + 10]
+            # the two demos' mean: each demo is within its spread of it
+            assert np.abs(block[:3] - e.action[t0, 10 * k:10 * k + 3]).max() <= lab.spread.max() + 1e-5, (i, lab.pa)
+            other = next(a for a in oracle.rows if a != arm)
+            if active_row(e.progress[t0], oracle.rows[other]) not in oracle.labels:
+                assert np.isnan(label[10 * (1 - k):10 * (1 - k) + 10]).all()
+            if lab.pa == "release":
+                # closed while the object is held above the bowl, open by the end of the step
+                assert block[9] == 1.0
+                last = oracle.label(e.va[active[-1]], e.progress[active[-1]], {})
+                assert last[10 * k + 9] == 0.0, i
+            else:
+                assert block[9] == 1.0
+
+
+def test_bc_loss_leaves_out_unlabelled_action_entries(lh1):
+    from maptca.train.bc import bc_loss
+    from maptca.train.demos import Samples
+    from maptca.train.losses import demo_loss
+
+    policy = copy.deepcopy(lh1.policy)
+    b = lh1.samples.take(slice(0, 8))
+    full = bc_loss(policy, b)
+    mean, _ = policy(b.va, b.progress, b.r_now)
+    target = policy.normalize_action(b.action)
+    assert torch.equal(full, demo_loss(mean, target, 1.0))
+    action = b.action.clone()
+    action[:, 10:] = float("nan")   # the right arm unlabelled
+    masked = bc_loss(policy, Samples(b.va, b.progress, b.r_now, action))
+    by_hand = (mean[:, :10] - target[:, :10]).pow(2).sum(-1).mean().detach()
+    assert torch.isfinite(masked) and float(masked.detach()) == pytest.approx(float(by_hand), rel=1e-6)
+    assert float(masked) < float(full)
+    masked.backward()
+    assert all(torch.isfinite(p.grad).all() for p in policy.parameters() if p.grad is not None)
+
+
+@pytest.fixture(scope="module")
+def dagger_runs(lh1, tmp_path_factory):
+    """BC then one DAgger round on the smoke lh1 demos, uninterrupted, and interrupted in the second training
+    (after the corrections were kept) then resumed."""
+    from maptca.train.dagger import DAggerConfig, train_with_corrections
+
+    tmp = tmp_path_factory.mktemp("dagger")
+    _, oracle = _oracle(lh1)
+    W, S = lh1.policy.config.window, lh1.policy.config.max_plan_steps
+    train, val = to_samples(lh1.episodes[:1], W, S), to_samples(lh1.episodes[1:], W, S)
+    bc = BCConfig(epochs=30, batch_size=64, lr=1e-3, threads=1)   # enough for the policy to reach the lifts
+    dagger = DAggerConfig(rounds=1, episodes=2, num_envs=2, stride=2)
+    build = lambda: build_policy(lh1.episodes, lh1.data.reply, embed_plan(lh1.data.reply, lh1.data.objects,
+                                                                          lh1.embedder), SIZES, seed=0)
+    args = (build, train, val, bc, dagger, lh1.spec, oracle)
+    full, ref, n = train_with_corrections(*args, tmp / "full", "key", num_workers=1)
+    # the interrupted run's first training is the same BC: its finished state is copied in (the rollouts and the
+    # second training run again)
+    (tmp / "part").mkdir()
+    shutil.copy(tmp / "full" / "training_state_round0.pt", tmp / "part")
+    with pytest.raises(Interrupt):
+        train_with_corrections(*args, tmp / "part", "key", num_workers=1, on_epoch_end=_interrupt_after(35))
+    kept = load_file(tmp / "part" / "corrections_round1.pt")
+    seen = []
+    resumed, res, n2 = train_with_corrections(*args, tmp / "part", "key", num_workers=1, on_epoch_end=seen.append)
+    return SimpleNamespace(full=full, ref=ref, n=n, kept=kept, resumed=resumed, res=res, n2=n2, seen=seen,
+                           oracle=oracle, train=train, tmp=tmp)
+
+
+def test_dagger_labels_only_the_arm_on_an_oracle_step_with_the_oracles_pose(dagger_runs):
+    from maptca.policy.features import active_row
+
+    oracle, kept = dagger_runs.oracle, dagger_runs.kept
+    assert dagger_runs.n == len(kept["action"]) > 0
+    for prog, action in zip(kept["progress"].numpy(), kept["action"].numpy()):
+        for arm, rows in oracle.rows.items():
+            i = active_row(prog, rows)
+            block = action[10 * ("left", "right").index(arm):][:10]
+            if i in oracle.labels:
+                assert np.isfinite(block).all() and np.allclose(block[3:9], oracle.labels[i].rotation, atol=1e-6)
+                assert block[9] in (0.0, 1.0)
+            else:
+                assert np.isnan(block).all()
+
+
+def test_dagger_retrains_fresh_weights_on_demos_and_corrections_and_resumes_to_the_same_policy(dagger_runs):
+    ref, res = dagger_runs.ref, dagger_runs.res
+    assert [r["dagger_round"] for r in ref.history] == [0] * 30 + [1] * 30
+    assert [r["epoch"] for r in ref.history] == list(range(1, 61))
+    # the second training's set: the demos twice plus the corrections
+    assert ref.history[-1]["train_samples"] == 2 * len(dagger_runs.train) + dagger_runs.n
+    assert ref.history[30]["initial_train_loss"] > ref.history[29]["losses/bc_train_loss"]   # fresh weights
+    assert res.resumed_from_epoch == 35 and dagger_runs.seen == list(range(36, 61)) and dagger_runs.n2 == dagger_runs.n
+    assert res.history == ref.history
+    _assert_same_state(dagger_runs.resumed.state_dict(), dagger_runs.full.state_dict())
+    assert np.isfinite(dagger_runs.full.log_std.detach().numpy()).all()
+
+
+def test_bc_stage_with_dagger_logs_every_rounds_epochs_and_its_settings(lh1, tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    from assets_defs.training import BCCheckpointConfig, dagger_settings
+    from maptca.tracking import Tracker
+    from maptca.train.stages import CheckpointEval, run_bc_stage
+
+    dagger = dagger_settings(BCCheckpointConfig(dagger_rounds=1, dagger_episodes=1, dagger_envs=1))
+    assert (dagger.rounds, dagger.episodes, dagger.num_envs, dagger.demo_repeat) == (1, 1, 1, 2)
+    tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
+    cfg = BCConfig(epochs=2, batch_size=128, threads=1)
+    summary = run_bc_stage(lh1.data, SIZES, cfg, 0.5, tmp_path / "out", tmp_path / "work", tracker, {},
+                           CheckpointEval(1, 10_000, num_envs=1), lh1.embedder, dagger=dagger)
+    assert [r["dagger_round"] for r in summary["history"]] == [0, 0, 1, 1]
+    assert summary["dagger_corrections"] >= 0 and (tmp_path / "work" / "corrections_round1.pt").exists()
+    run = MlflowClient(tracking_uri=tracker.uri).get_run(summary["mlflow_run_id"])
+    assert run.data.params["dagger.rounds"] == "1" and run.data.params["dagger.demo_repeat"] == "2"
+    history = MlflowClient(tracking_uri=tracker.uri).get_metric_history(run.info.run_id, "losses/bc_train_loss")
+    assert sorted(m.step for m in history) == [1, 2, 3, 4]

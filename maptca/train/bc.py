@@ -68,8 +68,14 @@ class BCResult:
 
 
 def bc_loss(policy: TCAPolicy, batch: Samples) -> torch.Tensor:
+    """The squared error of the Gaussian's mean (eq. 5's demonstration term with lambda 1); NaN action entries
+    are unlabelled and add nothing (DAgger corrections label only the acting arm: `maptca.train.dagger`)."""
     mean, _ = policy(batch.va, batch.progress, batch.r_now)
-    return demo_loss(mean, policy.normalize_action(batch.action), 1.0)
+    target = policy.normalize_action(batch.action)
+    labelled = ~torch.isnan(target)
+    if labelled.all():
+        return demo_loss(mean, target, 1.0)
+    return demo_loss(torch.where(labelled, mean, 0.0), torch.where(labelled, target, 0.0), 1.0)
 
 
 @torch.no_grad()
@@ -164,11 +170,16 @@ def _train_bc(policy, train, val, config, state_path, key, metrics, on_epoch_end
 @torch.no_grad()
 def set_exploration_from_residuals(policy: TCAPolicy, samples: Samples) -> None:
     """Sets the Gaussian's log std to the BC residual per action dim (clamped): DA-PPO then explores about as
-    far as the demos vary around the cloned mean."""
+    far as the demos vary around the cloned mean. Unlabelled (NaN) action entries are left out."""
     policy.eval()
     res = []
     for i in range(0, len(samples), 1024):
         b = samples.take(slice(i, i + 1024))
         res.append(policy(b.va, b.progress, b.r_now)[0] - policy.normalize_action(b.action))
-    std = torch.cat(res).std(dim=0).clamp_min(1e-6)
+    res = torch.cat(res)
+    if torch.isnan(res).any():
+        std = torch.stack([col[~torch.isnan(col)].std() for col in res.T])
+    else:
+        std = res.std(dim=0)
+    std = std.nan_to_num(1e-6).clamp_min(1e-6)
     policy.log_std.copy_(std.log().clamp(*LOG_STD_RANGE))

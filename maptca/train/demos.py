@@ -122,6 +122,13 @@ def relabel_goals(action: np.ndarray, progress: np.ndarray, steps: Sequence, goa
     return out
 
 
+def body_names(dataset) -> list[str]:
+    """The observed bodies of an LH_demo dataset (a `LeRobotDataset` or its root), in VA order."""
+    if isinstance(dataset, (str, Path)):
+        dataset = load_lerobot(dataset)
+    return [n.split(".")[0] for n in dataset.meta.features[OBS_ENV_STATE]["names"][::7]]   # "obj_a.x", ...
+
+
 def load_lh_demo(root: str | Path, task: str, horizon: int, steps: Sequence, robot_state: bool = False,
                  goal_pas: Sequence[str] = GOAL_PAS, pause_pas: Sequence[str] = PAUSE_PAS) -> list[DemoEpisode]:
     """Every episode of the LH_demo dataset at `root`, featurised for the policy (VA time scale `horizon`;
@@ -134,7 +141,7 @@ def load_lh_demo(root: str | Path, task: str, horizon: int, steps: Sequence, rob
     progress, r_now = data[PLAN_PROGRESS], data[REWARD_NOW].reshape(-1)
     command, target = data[ACTION_TASK_SPACE], data[TARGET_POSE].reshape(-1, 2, 7)
     action = pose_action(target, command[:, [6, 13]])
-    bodies = [n.split(".")[0] for n in dataset.meta.features[OBS_ENV_STATE]["names"][::7]]   # "obj_a.x", ...
+    bodies = body_names(dataset)
     objects = TASKS[task].scene_objects(json.loads((Path(root) / LH_META).read_text()).get("objects") or ())
     va = VAFeatures(task, len(bodies), horizon, robot_state, unoriented_bodies(bodies, objects))
     step_arms = [s.arm for s in steps]

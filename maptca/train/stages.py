@@ -16,14 +16,16 @@ import numpy as np
 from maptca.eval.rollout import EvalResult, evaluate_policy
 from maptca.io_utils import atomic_dir
 from maptca.planner.lh_demo_io import LH_META
+from maptca.planner.reward import to_pa_steps
 from maptca.planner.schema import PlannerReply
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.tracking import Tracker
 from maptca.train.bc import BCConfig, run_key, train_bc
 from maptca.train.build import build_policy, embed_plan
 from maptca.train.checkpoint import load_policy, save_policy
+from maptca.train.dagger import DAggerConfig, KeyposeOracle, train_with_corrections
 from maptca.train.dappo import DAPPOConfig, train_dappo
-from maptca.train.demos import load_lh_demo, split_episodes, to_samples
+from maptca.train.demos import body_names, load_lh_demo, split_episodes, to_samples
 from maptca.viz.plots import plot_curves
 
 log = logging.getLogger(__name__)
@@ -99,29 +101,45 @@ def _mlflow_run_id(work: Path, key: str) -> str | None:
 
 def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: float, out_dir: Path, work_dir: Path,
                  tracker: Tracker, tags: dict[str, str], evaluation: CheckpointEval, embedder,
-                 on_epoch_end=None, run_name: str = "bc_checkpoint") -> dict:
-    """BC on LH_demo: writes policy.pt, metrics.json and curves.png to `out_dir` atomically; returns the summary.
-    `run_name`: the MLflow run's name, before ``/<partition>``."""
+                 on_epoch_end=None, run_name: str = "bc_checkpoint", dagger: DAggerConfig | None = None) -> dict:
+    """BC on LH_demo (then `dagger.rounds` rounds of keypose-oracle corrections, `maptca.train.dagger`): writes
+    policy.pt, metrics.json and curves.png to `out_dir` atomically; returns the summary. `run_name`: the MLflow
+    run's name, before ``/<partition>``."""
+    dagger = dagger or DAggerConfig()
     episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, data.reply.steps)
-    policy = build_policy(episodes, data.reply, embed_plan(data.reply, data.objects, embedder), sizes,
-                          seed=config.seed)
+    step_embeddings = embed_plan(data.reply, data.objects, embedder)
+
+    def build():
+        return build_policy(episodes, data.reply, step_embeddings, sizes, seed=config.seed)
+
+    policy = build()
     train_eps, val_eps = split_episodes(episodes, val_fraction, config.seed)
     S, W = policy.config.max_plan_steps, policy.config.window
     train = to_samples(train_eps, W, S)
     val = to_samples(val_eps, W, S) if val_eps else train.take(slice(0, 0))
-    key = run_key(config, data.fingerprint, json.dumps(policy.config.to_dict()), str(val_fraction))
+    key = run_key(config, data.fingerprint, json.dumps(policy.config.to_dict()), str(val_fraction),
+                  *([json.dumps(asdict(dagger))] if dagger.rounds else []))
     work_dir.mkdir(parents=True, exist_ok=True)
     params = {**asdict(config), **{f"tca.{k}": v for k, v in policy.config.to_dict().items()},
+              **({f"dagger.{k}": v for k, v in asdict(dagger).items()} if dagger.rounds else {}),
               "val_fraction": val_fraction, "train_episodes": len(train_eps), "val_episodes": len(val_eps),
               "train_samples": len(train), "horizon": data.horizon}
     with tracker.run(f"{run_name}/{data.partition}", tags, params, _mlflow_run_id(work_dir, key)) as run:
         (work_dir / MLFLOW_RUN_FILE).write_text(f"{key} {run.run_id}")
-        result = train_bc(policy, train, val, config, work_dir / STATE_FILE, key, metrics=run, on_epoch_end=on_epoch_end)
+        corrections = 0
+        if dagger.rounds:
+            oracle = KeyposeOracle.fit(train_eps, to_pa_steps(data.reply), body_names(data.lh_demo_root))
+            policy, result, corrections = train_with_corrections(
+                build, train, val, config, dagger, data.env_spec(S), oracle, work_dir, key, metrics=run,
+                on_epoch_end=on_epoch_end)
+        else:
+            result = train_bc(policy, train, val, config, work_dir / STATE_FILE, key, metrics=run,
+                              on_epoch_end=on_epoch_end)
         ev = evaluation.run(policy, data.env_spec(S))
         summary = {"method": "bc", "partition": data.partition, "final": result.final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "train_samples": len(train),
-                   "val_samples": len(val), "params": params, "mlflow_run_id": run.run_id,
-                   "resumed_from_epoch": result.resumed_from_epoch}
+                   "val_samples": len(val), "dagger_corrections": corrections, "params": params,
+                   "mlflow_run_id": run.run_id, "resumed_from_epoch": result.resumed_from_epoch}
         run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success(),
              "eval/sim_unstable_episodes": ev.unstable_episodes()},
             len(result.history))

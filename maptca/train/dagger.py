@@ -1,0 +1,270 @@
+"""DAgger with a keypose oracle: the BC policy drives new scenes, and the frames where an arm lifts, moves or
+releases are labelled with the pose the demos rest at for that step, taken relative to the body the step is
+about. BC is then retrained from fresh weights on the demos plus these corrections.
+
+Why: with a few demos that share one timeline, a cloned policy keys its decisions to the time and to where the
+objects are, and fails at the same steps on every seed (the second move lowers near the bowl; the release waits
+for the demos' time of day). The labels of those steps are almost a function of one body's pose (they vary by
+0.1-0.5 cm across the 16 demos of a task), so an oracle can label the states the policy actually reaches.
+
+The corrections label only the acting arm's dimensions; the rest of the action is NaN, and BC's loss skips it
+(`maptca.train.bc.bc_loss`). Grasps, tilts and pushes have no oracle: their frames are not labelled, which is
+why the demos keep their share of the data (`DAggerConfig.demo_repeat`)."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from maptca.policy.action import PER_ARM
+from maptca.policy.features import WindowBuffer, active_row, arm_rows
+from maptca.policy.runtime import PolicyEnvSpec
+from maptca.policy.tca import TCAPolicy
+from maptca.sim.robot import ARMS
+from maptca.sim.vector import VectorEnv
+from maptca.train.bc import BCConfig, BCResult, train_bc
+from maptca.train.checkpoint import load_file, save_atomic
+from maptca.train.demos import DemoEpisode, Samples
+
+log = logging.getLogger(__name__)
+
+ORACLE_PAS = ("lift", "move", "release")
+HOLD_CLOSURE = 1.0        # a lift or a move carries the object: the hand stays closed
+OPEN_MARGIN = 0.005       # m: a release opens once the object is this close above the height the demos opened at
+
+
+@dataclass
+class DAggerConfig:
+    """Rounds of keypose-oracle corrections after BC (0: plain BC)."""
+
+    rounds: int = 0
+    episodes: int = 48        # scenes the policy drives per round
+    num_envs: int = 24        # of them at a time
+    stride: int = 2           # every stride-th frame of a labelled step is kept (neighbours are near copies)
+    demo_repeat: int = 2      # each demo sample counts this many times in the retraining set
+    seed0: int = 10_000       # round r's scenes: seeds seed0 + 1000 r, ... (apart from the evaluation's 20000s)
+
+    def __post_init__(self):
+        if self.rounds < 0:
+            raise ValueError(f"DAggerConfig.rounds must be >= 0; got {self.rounds!r}")
+        for name in ("episodes", "num_envs", "stride", "demo_repeat"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DAggerConfig.{name} must be >= 1; got {getattr(self, name)!r}")
+
+    def seeds(self, round_: int) -> list[int]:
+        start = self.seed0 + 1000 * round_
+        return list(range(start, start + self.episodes))
+
+
+@dataclass(frozen=True)
+class StepLabel:
+    """The oracle's label for one plan step: the arm's target pose is `offset` from the reference body's position
+    (or absolute, with no reference), oriented `rotation` (the action's 6-D rotation)."""
+
+    arm: int                 # 0 left, 1 right
+    pa: str
+    ref_body: int | None     # VA body index: the lifted object (its pose when the lift began) or the target body
+    offset: np.ndarray       # (3,) m
+    rotation: np.ndarray     # (6,)
+    spread: np.ndarray       # (3,) m: the std of the demos' offsets (how much of a function of the pose it is)
+    released_body: int | None = None   # a release: the object let go, whose height sets the closure
+    open_height: float = 0.0           # a release: the object's height above the reference where the demos opened
+
+
+def _body_xyz(va: np.ndarray, body: int) -> np.ndarray:
+    """The position of VA body `body` in a VA frame (F,) (`maptca.policy.features.VAFeatures`: 7 per body first)."""
+    return va[..., 7 * body:7 * body + 3]
+
+
+class KeyposeOracle:
+    """Per plan step of a lift, move or release, the pose the demos rest at, relative to the step's body."""
+
+    def __init__(self, labels: dict[int, StepLabel], steps: Sequence):
+        self.labels = labels
+        self.rows = arm_rows([s.arm for s in steps])
+
+    @classmethod
+    def fit(cls, episodes: Sequence[DemoEpisode], steps: Sequence, bodies: Sequence[str]) -> "KeyposeOracle":
+        """From demo episodes whose actions are the relabelled goals (`maptca.train.demos.relabel_goals`): the
+        label of a step's first frame is where the arm comes to rest, as an offset from the lifted object where
+        the lift began, or from the move's or release's target body (absolute when the target is not observed).
+
+        Args:
+            steps: the plan steps (`maptca.sim.plans.PAStep`: arm, pa, body, target).
+            bodies: the VA's body names, in order.
+        """
+        rows = arm_rows([s.arm for s in steps])
+        index = {b: i for i, b in enumerate(bodies)}
+        labels = {}
+        for i, s in enumerate(steps):
+            if s.pa not in ORACLE_PAS:
+                continue
+            k = ARMS.index(s.arm)
+            ref = index.get(s.body) if s.pa == "lift" else index.get(s.target)
+            offsets, rotations, opened = [], [], []
+            for e in episodes:
+                active = np.flatnonzero([active_row(p, rows[s.arm]) == i for p in e.progress])
+                if not len(active):
+                    continue
+                t0 = active[0]
+                label = e.action[t0, k * PER_ARM:k * PER_ARM + PER_ARM - 1]
+                origin = _body_xyz(e.va[t0], ref) if ref is not None else np.zeros(3)
+                offsets.append(label[:3] - origin)
+                rotations.append(label[3:])
+                if s.pa == "release":
+                    opening = active[e.action[active, k * PER_ARM + PER_ARM - 1] < 0.95]
+                    if len(opening):
+                        opened.append(_body_xyz(e.va[opening[0]], index[s.body])[2] - origin[2])
+            if not offsets:
+                raise ValueError(f"KeyposeOracle: plan step {i} ({s.arm} {s.pa} {s.body}) is active in no demo")
+            if s.pa == "release" and not opened:
+                raise ValueError(f"KeyposeOracle: plan step {i} ({s.arm} release {s.body}) opens the hand in no demo")
+            labels[i] = StepLabel(k, s.pa, ref, np.mean(offsets, 0), np.mean(rotations, 0), np.std(offsets, 0),
+                                  index[s.body] if s.pa == "release" else None,
+                                  float(np.mean(opened)) if opened else 0.0)
+        return cls(labels, steps)
+
+    def label(self, va: np.ndarray, progress: np.ndarray, anchors: dict[int, np.ndarray]) -> np.ndarray | None:
+        """The action label (A,) of one frame (va (F,), the latest VA frame; progress (S, 3)), NaN where the oracle
+        has nothing to say; None when no arm is on a step it labels.
+
+        `anchors`: per step, the reference body's position when the step began (`anchor`); a lift's object
+        moves with the hand, so its label stays where the lift started."""
+        out = np.full(len(ARMS) * PER_ARM, np.nan)
+        labelled = False
+        for arm, rows in self.rows.items():
+            i = active_row(progress, rows)
+            if i not in self.labels:
+                continue
+            lab = self.labels[i]
+            k = lab.arm
+            if lab.pa == "release":
+                origin = _body_xyz(va, lab.ref_body) if lab.ref_body is not None else np.zeros(3)
+                height = _body_xyz(va, lab.released_body)[2] - origin[2]
+                closure = 1.0 if height > lab.open_height + OPEN_MARGIN else 0.0
+            else:
+                origin, closure = anchors[i], HOLD_CLOSURE
+            out[k * PER_ARM:k * PER_ARM + 3] = origin + lab.offset
+            out[k * PER_ARM + 3:(k + 1) * PER_ARM - 1] = lab.rotation
+            out[(k + 1) * PER_ARM - 1] = closure
+            labelled = True
+        return out if labelled else None
+
+    def anchor(self, step: int | None, va: np.ndarray) -> np.ndarray | None:
+        """The reference position a lift or move keeps for its whole step, read at its first frame."""
+        lab = self.labels.get(step)
+        if lab is None or lab.pa == "release":
+            return None
+        return _body_xyz(va, lab.ref_body).copy() if lab.ref_body is not None else np.zeros(3)
+
+
+@torch.inference_mode()
+def collect_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeOracle, seeds: Sequence[int],
+                        num_envs: int, stride: int, num_workers: int | None = None,
+                        progress: bool = True) -> Samples:
+    """Runs the policy (its Gaussian's mean) for one episode per seed, `num_envs` at a time, and keeps every
+    `stride`-th frame where the oracle labels an arm: the window the policy saw, the plan progress, R_LLM(o_t)
+    and the oracle's label (NaN where it has none)."""
+    policy.eval()
+    device = next(policy.parameters()).device
+    W = policy.config.window
+    kept: list[tuple] = []
+    with VectorEnv(spec, num_envs, num_workers) as venv:
+        for b in tqdm(range(0, len(seeds), num_envs), desc="DAgger rollouts", leave=False, disable=not progress):
+            batch = list(seeds[b:b + num_envs])
+            n = len(batch)
+            padded = batch + [max(seeds) + 1 + i for i in range(num_envs - n)]   # spare envs: not labelled
+            obs, _ = venv.reset(seed=padded)
+            win = WindowBuffer(obs["va"], W)
+            va = win.buf
+            finished = np.zeros(num_envs, bool)
+            finished[n:] = True
+            current: list[dict[str, int | None]] = [{} for _ in range(num_envs)]   # arm -> its active step
+            anchors: list[dict[int, np.ndarray]] = [{} for _ in range(num_envs)]
+            t = 0
+            while not finished.all():
+                mean, _ = policy(torch.tensor(va, device=device), torch.tensor(obs["progress"], device=device),
+                                 torch.tensor(obs["r_now"][:, 0], device=device))
+                action = policy.env_action(mean).cpu().numpy().astype(np.float64)
+                for j in np.flatnonzero(~finished):
+                    frame, prog = va[j, -1], obs["progress"][j]
+                    for arm, rows in oracle.rows.items():
+                        i = active_row(prog, rows)
+                        if i != current[j].get(arm):
+                            current[j][arm] = i
+                            if (a := oracle.anchor(i, frame)) is not None:
+                                anchors[j][i] = a
+                    label = oracle.label(frame, prog, anchors[j])
+                    if label is not None and t % stride == 0:
+                        kept.append((va[j].copy(), prog.copy(), float(obs["r_now"][j, 0]), label))
+                obs, _, term, trunc, _ = venv.step(action)
+                ended = term | trunc
+                finished |= ended
+                va = win.push(obs["va"], ended)
+                t += 1
+    if not kept:
+        F = va.shape[-1]
+        return Samples(torch.zeros(0, W, F), torch.zeros((0, *obs["progress"].shape[1:])), torch.zeros(0),
+                       torch.zeros(0, len(ARMS) * PER_ARM))
+    cols = list(zip(*kept))
+    return Samples(*(torch.tensor(np.array(c), dtype=torch.float32) for c in cols))
+
+
+def concat(parts: Sequence[Samples]) -> Samples:
+    return Samples(*(torch.cat([getattr(p, f) for p in parts]) for f in ("va", "progress", "r_now", "action")))
+
+
+def _load_corrections(path: Path, key: str) -> Samples | None:
+    if not path.exists():
+        return None
+    state = load_file(path)
+    if state.get("run_key") != key:
+        return None
+    return Samples(state["va"], state["progress"], state["r_now"], state["action"])
+
+
+def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: Samples, bc: BCConfig,
+                           dagger: DAggerConfig, spec: PolicyEnvSpec, oracle: KeyposeOracle, work_dir: Path,
+                           key: str, metrics=None, on_epoch_end=None,
+                           num_workers: int | None = None) -> tuple[TCAPolicy, BCResult, int]:
+    """BC on the demos, then `dagger.rounds` rounds of: the last policy drives new scenes, the oracle labels them,
+    and a fresh policy (`build()`, the same initial weights) is trained on the demos (`demo_repeat` times) plus
+    every round's corrections so far.
+
+    Every training resumes from its own state file in `work_dir`, and each round's corrections are kept there,
+    so an interrupted run resumes where it stopped. Returns the last policy, its history (every round's epochs
+    in one list, numbered on; a row's `dagger_round` says which training it belongs to) and the number of
+    correction samples."""
+    history: list[dict[str, float]] = []
+    corrections: list[Samples] = []
+    resumed = 0   # the global epoch the last resumed training went on from (0: nothing resumed)
+    for r in range(dagger.rounds + 1):
+        policy = build()
+        train = demos if r == 0 else concat([demos] * dagger.demo_repeat + corrections)
+        offset = len(history)
+        sink = None if metrics is None else (lambda row, epoch, o=offset: metrics(row, o + epoch))
+        done = None if on_epoch_end is None else (lambda epoch, o=offset: on_epoch_end(o + epoch))
+        result = train_bc(policy, train, val, bc, work_dir / f"training_state_round{r}.pt", f"{key}/round{r}",
+                          metrics=sink, on_epoch_end=done)
+        if result.resumed_from_epoch:
+            resumed = offset + result.resumed_from_epoch
+        history += [{**row, "epoch": offset + row["epoch"], "dagger_round": r, "train_samples": len(train)}
+                    for row in result.history]
+        if r == dagger.rounds:
+            return policy, BCResult(history, resumed), sum(len(c) for c in corrections)
+        path = work_dir / f"corrections_round{r + 1}.pt"
+        found = _load_corrections(path, f"{key}/round{r + 1}")
+        if found is None:
+            found = collect_corrections(policy, spec, oracle, dagger.seeds(r), dagger.num_envs, dagger.stride,
+                                        num_workers)
+            save_atomic({"run_key": f"{key}/round{r + 1}", "va": found.va, "progress": found.progress,
+                         "r_now": found.r_now, "action": found.action}, path)
+        log.info("DAgger round %d: %d corrections from %d scenes", r + 1, len(found), dagger.episodes)
+        corrections.append(found)
+    raise AssertionError("unreachable")
