@@ -78,10 +78,11 @@ def _train_baseline(context: AssetExecutionContext, config: BaselineCheckpointCo
     bc, sizes = bc_settings(config.bc, use_context=use_context)
     bc_out, out = storage.path(asset_name, task, "bc"), final_policy(storage, asset_name, task).parent
     tracker = storage.tracker(task)
+    epochs = config.bc.epochs * (config.bc.dagger_rounds + 1)   # BC, then one training per DAgger round
     bc_summary = run_bc_stage(data, sizes, bc, config.bc.val_fraction, bc_out, storage.path("work", asset_name, task, "bc"),
                               tracker, training_tags(context, f"{method}/bc", BASELINE_CODE_VERSION),
                               checkpoint_eval(config.bc, storage), Embedder(),
-                              on_epoch_end=lambda e: context.log.info(f"{method} BC epoch {e}/{config.bc.epochs * (config.bc.dagger_rounds + 1)}"),
+                              on_epoch_end=lambda e: context.log.info(f"{method} BC epoch {e}/{epochs}"),
                               run_name=f"{asset_name}/bc", dagger=dagger_settings(config.bc))
     summary = run_dappo_stage(data, bc_out, ppo_settings(config.dappo), out,
                               storage.path("work", asset_name, task, "dappo"), tracker,

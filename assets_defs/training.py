@@ -187,10 +187,11 @@ def bc_checkpoint(context: AssetExecutionContext, config: BCCheckpointConfig, st
     data = _task_data(storage, partition, config.horizon_factor)
     bc, sizes = bc_settings(config)
     out = storage.path("bc_checkpoint", partition)
+    epochs = config.epochs * (config.dagger_rounds + 1)   # BC, then one training per DAgger round
     summary = run_bc_stage(data, sizes, bc, config.val_fraction, out, storage.path("work", "bc_checkpoint", partition),
                            storage.tracker(partition), training_tags(context, "MAP-TCA/bc", BC_CODE_VERSION),
                            checkpoint_eval(config, storage), Embedder(),
-                           on_epoch_end=lambda e: context.log.info(f"BC epoch {e}/{config.epochs * (config.dagger_rounds + 1)}"),
+                           on_epoch_end=lambda e: context.log.info(f"BC epoch {e}/{epochs}"),
                            dagger=dagger_settings(config))
     context.log.info(f"BC {partition}: val loss {summary['final']['losses/bc_val_loss']:.4f}, "
                      f"PA success {summary['eval']['average_pa_success']:.2f}")

@@ -48,7 +48,7 @@ class DAggerConfig:
     num_envs: int = 24        # of them at a time
     stride: int = 2           # every stride-th frame of a labelled step is kept (neighbours are near copies)
     demo_repeat: int = 2      # each demo sample counts this many times in the retraining set
-    seed0: int = 10_000       # round r's scenes: seeds seed0 + 1000 r, ... (apart from the evaluation's 20000s)
+    seed0: int = 10_000       # round r's scenes: seeds seed0 + 1000 (r - 1), ... (apart from the evaluation's 20000s)
 
     def __post_init__(self):
         if self.rounds < 0:
@@ -58,7 +58,8 @@ class DAggerConfig:
                 raise ValueError(f"DAggerConfig.{name} must be >= 1; got {getattr(self, name)!r}")
 
     def seeds(self, round_: int) -> list[int]:
-        start = self.seed0 + 1000 * round_
+        """The scenes of DAgger round `round_` (1, 2, ...)."""
+        start = self.seed0 + 1000 * (round_ - 1)
         return list(range(start, start + self.episodes))
 
 
@@ -245,6 +246,10 @@ def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: 
     corrections: list[Samples] = []
     resumed = 0   # the global epoch the last resumed training went on from (0: nothing resumed)
     for r in range(dagger.rounds + 1):
+        if r > 0:   # the last policy drives round r's scenes
+            path = work_dir / f"corrections_round{r}.pt"
+            corrections.append(_round_corrections(policy, spec, oracle, dagger, r, path, f"{key}/round{r}",
+                                                  num_workers))
         policy = build()
         train = demos if r == 0 else concat([demos] * dagger.demo_repeat + corrections)
         offset = len(history)
@@ -256,15 +261,18 @@ def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: 
             resumed = offset + result.resumed_from_epoch
         history += [{**row, "epoch": offset + row["epoch"], "dagger_round": r, "train_samples": len(train)}
                     for row in result.history]
-        if r == dagger.rounds:
-            return policy, BCResult(history, resumed), sum(len(c) for c in corrections)
-        path = work_dir / f"corrections_round{r + 1}.pt"
-        found = _load_corrections(path, f"{key}/round{r + 1}")
-        if found is None:
-            found = collect_corrections(policy, spec, oracle, dagger.seeds(r), dagger.num_envs, dagger.stride,
-                                        num_workers)
-            save_atomic({"run_key": f"{key}/round{r + 1}", "va": found.va, "progress": found.progress,
-                         "r_now": found.r_now, "action": found.action}, path)
-        log.info("DAgger round %d: %d corrections from %d scenes", r + 1, len(found), dagger.episodes)
-        corrections.append(found)
-    raise AssertionError("unreachable")
+    return policy, BCResult(history, resumed), sum(len(c) for c in corrections)
+
+
+def _round_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeOracle, dagger: DAggerConfig,
+                       round_: int, path: Path, key: str, num_workers: int | None) -> Samples:
+    """Round `round_`'s corrections: kept in `path` for run `key` (read back on a resumed run), else collected
+    on the round's seeds and written there atomically."""
+    found = _load_corrections(path, key)
+    if found is None:
+        found = collect_corrections(policy, spec, oracle, dagger.seeds(round_), dagger.num_envs, dagger.stride,
+                                    num_workers)
+        save_atomic({"run_key": key, "va": found.va, "progress": found.progress, "r_now": found.r_now,
+                     "action": found.action}, path)
+    log.info("DAgger round %d: %d corrections from %d scenes", round_, len(found), dagger.episodes)
+    return found
