@@ -72,9 +72,7 @@ def bc_loss(policy: TCAPolicy, batch: Samples) -> torch.Tensor:
     are unlabelled and add nothing (DAgger corrections label only the acting arm: `maptca.train.dagger`)."""
     mean, _ = policy(batch.va, batch.progress, batch.r_now)
     target = policy.normalize_action(batch.action)
-    labelled = ~torch.isnan(target)
-    if labelled.all():
-        return demo_loss(mean, target, 1.0)
+    labelled = ~torch.isnan(target)   # where everything is labelled, the same values as the plain demo loss
     return demo_loss(torch.where(labelled, mean, 0.0), torch.where(labelled, target, 0.0), 1.0)
 
 

@@ -29,7 +29,7 @@ from maptca.policy.tca import TCAPolicy
 from maptca.sim.robot import ARMS
 from maptca.sim.vector import VectorEnv
 from maptca.train.bc import BCConfig, BCResult, train_bc
-from maptca.train.checkpoint import load_file, save_atomic
+from maptca.train.checkpoint import resume_state, save_atomic
 from maptca.train.demos import DemoEpisode, Samples
 
 log = logging.getLogger(__name__)
@@ -221,15 +221,6 @@ def concat(parts: Sequence[Samples]) -> Samples:
     return Samples(*(torch.cat([getattr(p, f) for p in parts]) for f in ("va", "progress", "r_now", "action")))
 
 
-def _load_corrections(path: Path, key: str) -> Samples | None:
-    if not path.exists():
-        return None
-    state = load_file(path)
-    if state.get("run_key") != key:
-        return None
-    return Samples(state["va"], state["progress"], state["r_now"], state["action"])
-
-
 def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: Samples, bc: BCConfig,
                            dagger: DAggerConfig, spec: PolicyEnvSpec, oracle: KeyposeOracle, work_dir: Path,
                            key: str, metrics=None, on_epoch_end=None,
@@ -268,8 +259,10 @@ def _round_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeOr
                        round_: int, path: Path, key: str, num_workers: int | None) -> Samples:
     """Round `round_`'s corrections: kept in `path` for run `key` (read back on a resumed run), else collected
     on the round's seeds and written there atomically."""
-    found = _load_corrections(path, key)
-    if found is None:
+    kept = resume_state(path, key)
+    if kept is not None:
+        found = Samples(kept["va"], kept["progress"], kept["r_now"], kept["action"])
+    else:
         found = collect_corrections(policy, spec, oracle, dagger.seeds(round_), dagger.num_envs, dagger.stride,
                                     num_workers)
         save_atomic({"run_key": key, "va": found.va, "progress": found.progress, "r_now": found.r_now,
