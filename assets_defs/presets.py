@@ -30,7 +30,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "pa_dataset": {"config": {"rounds": 6}},
         "lh_demo": {"config": {"demos": 16, "max_tries": 40}},
         "bc_checkpoint": {"config": {"epochs": 25, "window": 8, "d_model": 128, "lh_layers": 2, "threads": 2,
-                                     "eval_episodes": 25, "eval_envs": 25}},
+                                     "eval_episodes": 25, "eval_envs": 25, "dagger_rounds": 1}},
         "dappo_checkpoint": {"config": {"iterations": 5, "num_envs": 8, "eval_episodes": 25, "eval_envs": 25}},
     }},
     # the paper's scale: 500 parallel envs (a GPU box: add --set dappo_checkpoint.device=cuda), 50 LH demos
@@ -56,6 +56,9 @@ def _with_baselines(ops: dict[str, Any], evaluation: dict[str, Any], check_episo
     for name in ("tca_checkpoint", "damat_checkpoint"):
         ops[name] = {"config": copy.deepcopy(training)}
         ops[name]["config"]["bc"]["eval_episodes"] = check_episodes
+        # DAgger (not in the paper) is MAP-TCA's only: the baselines train as published; it would double the
+        # added training time (their config can switch it on: --set tca_checkpoint.bc.dagger_rounds=1)
+        ops[name]["config"]["bc"].pop("dagger_rounds", None)
     ops["eval_report"] = {"config": evaluation}
     return ops
 

@@ -84,6 +84,9 @@ class BCCheckpointConfig(_TrainingConfig):
     dagger_stride: int = Field(default=2, ge=1, description="every n-th labelled frame is kept")
     dagger_demo_repeat: int = Field(default=2, ge=1, description="times each demo sample counts in the retraining "
                                     "set (the oracle labels no grasp: the demos keep their share)")
+    dagger_stall_factor: float = Field(default=1.5, gt=0, description="an arm is labelled until it has been on its "
+                                       "step this many times the demos' longest run of it (a stalled step would "
+                                       "flood the corrections with near-copies)")
 
 
 class DAPPOCheckpointConfig(_TrainingConfig):
@@ -128,7 +131,8 @@ def dagger_settings(config: BCCheckpointConfig):
     from maptca.train.dagger import DAggerConfig
 
     return DAggerConfig(rounds=config.dagger_rounds, episodes=config.dagger_episodes, num_envs=config.dagger_envs,
-                        stride=config.dagger_stride, demo_repeat=config.dagger_demo_repeat)
+                        stride=config.dagger_stride, demo_repeat=config.dagger_demo_repeat,
+                        stall_factor=config.dagger_stall_factor)
 
 
 def ppo_settings(config: DAPPOCheckpointConfig):

@@ -46,6 +46,17 @@ def test_the_default_checks_run_eval_reports_episodes_so_it_reads_them_from_the_
     assert ops["tca_checkpoint"]["config"]["bc"]["eval_episodes"] == 5   # the baselines' BC check: a sanity check
 
 
+def test_dagger_is_map_tcas_at_the_default_preset_and_the_baselines_train_as_published():
+    from assets_defs.baselines import BaselineCheckpointConfig
+    from assets_defs.training import BCCheckpointConfig
+
+    ops = run_config("default")["ops"]
+    assert BCCheckpointConfig(**ops["bc_checkpoint"]["config"]).dagger_rounds == 1
+    for name in ("tca_checkpoint", "damat_checkpoint"):
+        assert BaselineCheckpointConfig(**ops[name]["config"]).bc.dagger_rounds == 0, name
+    assert BCCheckpointConfig(**run_config("smoke")["ops"]["bc_checkpoint"]["config"]).dagger_rounds == 0
+
+
 def test_storage_writes_atomically(tmp_path):
     storage = Storage(root=str(tmp_path))
     with storage.atomic_dir("a", "b") as tmp:

@@ -508,6 +508,31 @@ def test_keypose_oracle_gives_back_the_demos_rest_pose_and_opens_where_the_demos
                 assert block[9] == 1.0
 
 
+def test_keypose_oracle_leaves_an_arm_stalled_on_its_step_unlabelled(lh1):
+    from maptca.policy.features import active_row
+    from maptca.train.dagger import DAggerConfig
+
+    steps, oracle = _oracle(lh1)
+    nb = oracle.n_bodies
+    assert nb == (lh1.episodes[0].va.shape[1] - 3) // 7
+    for i, lab in oracle.labels.items():
+        k, arm = lab.arm, steps[i].arm
+        runs = [e.va[[active_row(p, oracle.rows[arm]) == i for p in e.progress], 7 * nb + 1 + k]
+                for e in lh1.episodes]
+        assert lab.longest == pytest.approx(max(r.max() for r in runs if len(r)))   # the demos' longest run
+        e = next(e for e in lh1.episodes if any(active_row(p, oracle.rows[arm]) == i for p in e.progress))
+        t0 = next(t for t, p in enumerate(e.progress) if active_row(p, oracle.rows[arm]) == i)
+        anchors = {j: oracle.anchor(j, e.va[t0]) for j in oracle.labels}
+        frame = e.va[t0].copy()
+        for clock, labelled in ((1.49 * lab.longest, True), (1.51 * lab.longest, False)):
+            frame[7 * nb + 1 + k] = clock
+            label = oracle.label(frame, e.progress[t0], anchors, stall_factor=1.5)
+            block = None if label is None else label[10 * k:10 * k + 10]
+            assert (block is not None and np.isfinite(block).all()) == labelled, (i, lab.pa, clock)
+    with pytest.raises(ValueError, match="stall_factor.*0"):
+        DAggerConfig(stall_factor=0)
+
+
 def test_bc_loss_leaves_out_unlabelled_action_entries(lh1):
     from maptca.train.bc import bc_loss
     from maptca.train.demos import Samples
@@ -563,11 +588,12 @@ def test_dagger_labels_only_the_arm_on_an_oracle_step_with_the_oracles_pose(dagg
 
     oracle, kept = dagger_runs.oracle, dagger_runs.kept
     assert dagger_runs.n == len(kept["action"]) > 0
-    for prog, action in zip(kept["progress"].numpy(), kept["action"].numpy()):
+    clock = 7 * oracle.n_bodies + 1
+    for va, prog, action in zip(kept["va"].numpy(), kept["progress"].numpy(), kept["action"].numpy()):
         for arm, rows in oracle.rows.items():
-            i = active_row(prog, rows)
-            block = action[10 * ("left", "right").index(arm):][:10]
-            if i in oracle.labels:
+            i, k = active_row(prog, rows), ("left", "right").index(arm)
+            block = action[10 * k:][:10]
+            if i in oracle.labels and va[-1, clock + k] <= 1.5 * oracle.labels[i].longest:   # (not stalled)
                 assert np.isfinite(block).all() and np.allclose(block[3:9], oracle.labels[i].rotation, atol=1e-6)
                 assert block[9] in (0.0, 1.0)
             else:

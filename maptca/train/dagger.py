@@ -9,7 +9,12 @@ for the demos' time of day). The labels of those steps are almost a function of 
 
 The corrections label only the acting arm's dimensions; the rest of the action is NaN, and BC's loss skips it
 (`maptca.train.bc.bc_loss`). Grasps, tilts and pushes have no oracle: their frames are not labelled, which is
-why the demos keep their share of the data (`DAggerConfig.demo_repeat`)."""
+why the demos keep their share of the data (`DAggerConfig.demo_repeat`).
+
+An arm stalled on a step (its phase clock past `DAggerConfig.stall_factor` times the demos' longest run of that
+step) is not labelled either: a stalled move yields a near-copy every kept frame until the horizon, and on lh2
+that flood (70 % of the corrections) cost the grasps more than the move gained (average PA success 0.30 against
+BC's 0.54; with the cap, 0.62)."""
 
 from __future__ import annotations
 
@@ -49,6 +54,7 @@ class DAggerConfig:
     stride: int = 2           # every stride-th frame of a labelled step is kept (neighbours are near copies)
     demo_repeat: int = 2      # each demo sample counts this many times in the retraining set
     seed0: int = 10_000       # round r's scenes: seeds seed0 + 1000 (r - 1), ... (apart from the evaluation's 20000s)
+    stall_factor: float = 1.5  # an arm is labelled until it has been on its step this many times the demos' longest
 
     def __post_init__(self):
         if self.rounds < 0:
@@ -56,6 +62,8 @@ class DAggerConfig:
         for name in ("episodes", "num_envs", "stride", "demo_repeat"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DAggerConfig.{name} must be >= 1; got {getattr(self, name)!r}")
+        if not self.stall_factor > 0:
+            raise ValueError(f"DAggerConfig.stall_factor must be > 0; got {self.stall_factor!r}")
 
     def seeds(self, round_: int) -> list[int]:
         """The scenes of DAgger round `round_` (1, 2, ...)."""
@@ -74,6 +82,7 @@ class StepLabel:
     offset: np.ndarray       # (3,) m
     rotation: np.ndarray     # (6,)
     spread: np.ndarray       # (3,) m: the std of the demos' offsets (how much of a function of the pose it is)
+    longest: float           # the demos' longest run of the step, as the arm's phase clock (VA units)
     released_body: int | None = None   # a release: the object let go, whose height sets the closure
     open_height: float = 0.0           # a release: the object's height above the reference where the demos opened
 
@@ -83,12 +92,18 @@ def _body_xyz(va: np.ndarray, body: int) -> np.ndarray:
     return va[..., 7 * body:7 * body + 3]
 
 
+def _clock(va: np.ndarray, n_bodies: int, arm: int) -> np.ndarray:
+    """Arm `arm`'s phase clock in VA frames (..., F): after the bodies' poses and the time."""
+    return va[..., 7 * n_bodies + 1 + arm]
+
+
 class KeyposeOracle:
     """Per plan step of a lift, move or release, the pose the demos rest at, relative to the step's body."""
 
-    def __init__(self, labels: dict[int, StepLabel], steps: Sequence):
+    def __init__(self, labels: dict[int, StepLabel], steps: Sequence, n_bodies: int):
         self.labels = labels
         self.rows = arm_rows([s.arm for s in steps])
+        self.n_bodies = n_bodies
 
     @classmethod
     def fit(cls, episodes: Sequence[DemoEpisode], steps: Sequence, bodies: Sequence[str]) -> "KeyposeOracle":
@@ -108,12 +123,13 @@ class KeyposeOracle:
                 continue
             k = ARMS.index(s.arm)
             ref = index.get(s.body) if s.pa == "lift" else index.get(s.target)
-            offsets, rotations, opened = [], [], []
+            offsets, rotations, opened, longest = [], [], [], 0.0
             for e in episodes:
                 active = np.flatnonzero([active_row(p, rows[s.arm]) == i for p in e.progress])
                 if not len(active):
                     continue
                 t0 = active[0]
+                longest = max(longest, float(_clock(e.va[active], len(bodies), k).max()))
                 label = e.action[t0, k * PER_ARM:k * PER_ARM + PER_ARM - 1]
                 origin = _body_xyz(e.va[t0], ref) if ref is not None else np.zeros(3)
                 offsets.append(label[:3] - origin)
@@ -127,16 +143,18 @@ class KeyposeOracle:
             if s.pa == "release" and not opened:
                 raise ValueError(f"KeyposeOracle: plan step {i} ({s.arm} release {s.body}) opens the hand in no demo")
             labels[i] = StepLabel(k, s.pa, ref, np.mean(offsets, 0), np.mean(rotations, 0), np.std(offsets, 0),
-                                  index[s.body] if s.pa == "release" else None,
+                                  longest, index[s.body] if s.pa == "release" else None,
                                   float(np.mean(opened)) if opened else 0.0)
-        return cls(labels, steps)
+        return cls(labels, steps, len(bodies))
 
-    def label(self, va: np.ndarray, progress: np.ndarray, anchors: dict[int, np.ndarray]) -> np.ndarray | None:
+    def label(self, va: np.ndarray, progress: np.ndarray, anchors: dict[int, np.ndarray],
+              stall_factor: float = float("inf")) -> np.ndarray | None:
         """The action label (A,) of one frame (va (F,), the latest VA frame; progress (S, 3)), NaN where the oracle
         has nothing to say; None when no arm is on a step it labels.
 
         `anchors`: per step, the reference body's position when the step began (`anchor`); a lift's object
-        moves with the hand, so its label stays where the lift started."""
+        moves with the hand, so its label stays where the lift started. An arm that has been on its step longer
+        than `stall_factor` times the demos' longest run of it is not labelled (stalled)."""
         out = np.full(len(ARMS) * PER_ARM, np.nan)
         labelled = False
         for arm, rows in self.rows.items():
@@ -145,6 +163,8 @@ class KeyposeOracle:
                 continue
             lab = self.labels[i]
             k = lab.arm
+            if _clock(va, self.n_bodies, k) > stall_factor * lab.longest:
+                continue
             if lab.pa == "release":
                 origin = _body_xyz(va, lab.ref_body) if lab.ref_body is not None else np.zeros(3)
                 height = _body_xyz(va, lab.released_body)[2] - origin[2]
@@ -167,11 +187,11 @@ class KeyposeOracle:
 
 @torch.inference_mode()
 def collect_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeOracle, seeds: Sequence[int],
-                        num_envs: int, stride: int, num_workers: int | None = None,
-                        progress: bool = True) -> Samples:
+                        num_envs: int, stride: int, stall_factor: float = float("inf"),
+                        num_workers: int | None = None, progress: bool = True) -> Samples:
     """Runs the policy (its Gaussian's mean) for one episode per seed, `num_envs` at a time, and keeps every
-    `stride`-th frame where the oracle labels an arm: the window the policy saw, the plan progress, R_LLM(o_t)
-    and the oracle's label (NaN where it has none)."""
+    `stride`-th frame where the oracle labels an arm (one not stalled past `stall_factor`, `KeyposeOracle.label`):
+    the window the policy saw, the plan progress, R_LLM(o_t) and the oracle's label (NaN where it has none)."""
     policy.eval()
     device = next(policy.parameters()).device
     W = policy.config.window
@@ -201,7 +221,7 @@ def collect_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeO
                             current[j][arm] = i
                             if (a := oracle.anchor(i, frame)) is not None:
                                 anchors[j][i] = a
-                    label = oracle.label(frame, prog, anchors[j])
+                    label = oracle.label(frame, prog, anchors[j], stall_factor)
                     if label is not None and t % stride == 0:
                         kept.append((va[j].copy(), prog.copy(), float(obs["r_now"][j, 0]), label))
                 obs, _, term, trunc, _ = venv.step(action)
@@ -264,7 +284,7 @@ def _round_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeOr
         found = Samples(kept["va"], kept["progress"], kept["r_now"], kept["action"])
     else:
         found = collect_corrections(policy, spec, oracle, dagger.seeds(round_), dagger.num_envs, dagger.stride,
-                                    num_workers)
+                                    dagger.stall_factor, num_workers)
         save_atomic({"run_key": key, "va": found.va, "progress": found.progress, "r_now": found.r_now,
                      "action": found.action}, path)
     log.info("DAgger round %d: %d corrections from %d scenes", round_, len(found), dagger.episodes)
