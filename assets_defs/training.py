@@ -87,6 +87,8 @@ class BCCheckpointConfig(_TrainingConfig):
     dagger_stall_factor: float = Field(default=1.5, gt=0, description="an arm is labelled until it has been on its "
                                        "step this many times the demos' longest run of it (a stalled step would "
                                        "flood the corrections with near-copies)")
+    dagger_val_episodes: int = Field(default=25, ge=0, description="validation scenes (seeds from 30000) that BC's "
+                                     "and every round's policy run; the best is the checkpoint (0: the last)")
 
 
 class DAPPOCheckpointConfig(_TrainingConfig):
@@ -132,7 +134,7 @@ def dagger_settings(config: BCCheckpointConfig):
 
     return DAggerConfig(rounds=config.dagger_rounds, episodes=config.dagger_episodes, num_envs=config.dagger_envs,
                         stride=config.dagger_stride, demo_repeat=config.dagger_demo_repeat,
-                        stall_factor=config.dagger_stall_factor)
+                        stall_factor=config.dagger_stall_factor, val_episodes=config.dagger_val_episodes)
 
 
 def ppo_settings(config: DAPPOCheckpointConfig):
@@ -176,6 +178,8 @@ def training_metadata(summary: dict, out: Path) -> dict:
         "eval_episodes": ev["episodes"],
         "eval_sim_unstable_episodes": ev["sim_unstable_episodes"],
         "pa_success": MetadataValue.md("\n".join(rows)),
+        **({"dagger_val_pa_success": [round(v, 3) for v in summary["dagger_val_pa_success"]],
+            "dagger_round_kept": summary["dagger_round_kept"]} if summary.get("dagger_val_pa_success") else {}),
         "training_curves": MetadataValue.md(f"![curves](data:image/png;base64,{base64.b64encode(png).decode()})"),
     }
 

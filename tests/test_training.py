@@ -569,7 +569,8 @@ def dagger_runs(lh1, tmp_path_factory):
     build = lambda: build_policy(lh1.episodes, lh1.data.reply, embed_plan(lh1.data.reply, lh1.data.objects,
                                                                           lh1.embedder), SIZES, seed=0)
     args = (build, train, val, bc, dagger, lh1.spec, oracle)
-    full, ref, n = train_with_corrections(*args, tmp / "full", "key", num_workers=1)
+    fulls, ref, n = train_with_corrections(*args, tmp / "full", "key", num_workers=1)
+    full = fulls[-1]
     # the interrupted run's first training is the same BC: its finished state is copied in (the rollouts and the
     # second training run again)
     (tmp / "part").mkdir()
@@ -579,8 +580,8 @@ def dagger_runs(lh1, tmp_path_factory):
     kept = load_file(tmp / "part" / "corrections_round1.pt")
     seen = []
     resumed, res, n2 = train_with_corrections(*args, tmp / "part", "key", num_workers=1, on_epoch_end=seen.append)
-    return SimpleNamespace(full=full, ref=ref, n=n, kept=kept, resumed=resumed, res=res, n2=n2, seen=seen,
-                           oracle=oracle, train=train, tmp=tmp)
+    return SimpleNamespace(full=full, fulls=fulls, ref=ref, n=n, kept=kept, resumed=resumed[-1], res=res, n2=n2,
+                           seen=seen, oracle=oracle, train=train, tmp=tmp, dagger=dagger)
 
 
 def test_dagger_labels_only_the_arm_on_an_oracle_step_with_the_oracles_pose(dagger_runs):
@@ -613,6 +614,25 @@ def test_dagger_retrains_fresh_weights_on_demos_and_corrections_and_resumes_to_t
     assert np.isfinite(dagger_runs.full.log_std.detach().numpy()).all()
 
 
+def test_dagger_keeps_the_round_whose_policy_does_best_on_the_validation_scenes(dagger_runs, lh1, tmp_path):
+    from dataclasses import replace
+
+    from maptca.eval.rollout import evaluate_policy
+    from maptca.train.dagger import select_round
+
+    untrained = build_policy(lh1.episodes, lh1.data.reply, embed_plan(lh1.data.reply, lh1.data.objects,
+                                                                      lh1.embedder), SIZES, seed=0)
+    dagger = replace(dagger_runs.dagger, val_episodes=2, val_seed0=30_000)
+    trained = dagger_runs.full
+    kept, scores = select_round([untrained, trained], lh1.spec, dagger, tmp_path, num_workers=1)
+    by_hand = [evaluate_policy(p, lh1.spec, [30_000, 30_001], num_envs=2, num_workers=1,
+                               progress=False).average_pa_success() for p in (untrained, trained)]
+    assert scores == pytest.approx(by_hand) and scores[1] > scores[0] and kept == 1
+    assert select_round([trained, untrained], lh1.spec, dagger, tmp_path, num_workers=1) == (0, scores[::-1])
+    assert select_round([untrained, trained], lh1.spec, replace(dagger, val_episodes=0)) == (1, [])
+    assert "val_episodes" not in dagger.training_fields() and "stall_factor" in dagger.training_fields()
+
+
 def test_bc_stage_with_dagger_logs_every_rounds_epochs_and_its_settings(lh1, tmp_path):
     from mlflow.tracking import MlflowClient
 
@@ -620,8 +640,9 @@ def test_bc_stage_with_dagger_logs_every_rounds_epochs_and_its_settings(lh1, tmp
     from maptca.tracking import Tracker
     from maptca.train.stages import CheckpointEval, run_bc_stage
 
-    dagger = dagger_settings(BCCheckpointConfig(dagger_rounds=1, dagger_episodes=1, dagger_envs=1))
-    assert (dagger.rounds, dagger.episodes, dagger.num_envs, dagger.demo_repeat) == (1, 1, 1, 2)
+    dagger = dagger_settings(BCCheckpointConfig(dagger_rounds=1, dagger_episodes=1, dagger_envs=1,
+                                                dagger_val_episodes=1))
+    assert (dagger.rounds, dagger.episodes, dagger.num_envs, dagger.demo_repeat, dagger.val_episodes) == (1, 1, 1, 2, 1)
     tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
     cfg = BCConfig(epochs=2, batch_size=128, threads=1)
     summary = run_bc_stage(lh1.data, SIZES, cfg, 0.5, tmp_path / "out", tmp_path / "work", tracker, {},
@@ -632,3 +653,6 @@ def test_bc_stage_with_dagger_logs_every_rounds_epochs_and_its_settings(lh1, tmp
     assert run.data.params["dagger.rounds"] == "1" and run.data.params["dagger.demo_repeat"] == "2"
     history = MlflowClient(tracking_uri=tracker.uri).get_metric_history(run.info.run_id, "losses/bc_train_loss")
     assert sorted(m.step for m in history) == [1, 2, 3, 4]
+    val = MlflowClient(tracking_uri=tracker.uri).get_metric_history(run.info.run_id, "dagger/val_average_pa_success")
+    assert [m.value for m in sorted(val, key=lambda m: m.step)] == summary["dagger_val_pa_success"]
+    assert len(val) == 2 and summary["dagger_round_kept"] == int(np.argmax(summary["dagger_val_pa_success"]))

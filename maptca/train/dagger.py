@@ -14,19 +14,25 @@ why the demos keep their share of the data (`DAggerConfig.demo_repeat`).
 An arm stalled on a step (its phase clock past `DAggerConfig.stall_factor` times the demos' longest run of that
 step) is not labelled either: a stalled move yields a near-copy every kept frame until the horizon, and on lh2
 that flood (70 % of the corrections) cost the grasps more than the move gained (average PA success 0.30 against
-BC's 0.54; with the cap, 0.62)."""
+BC's 0.54; with the cap, 0.62).
+
+A retrained policy can still come out worse than BC: closed-loop success swings between trainings (lh3's
+grasps fell to 0.48 in one retraining, from 1.0), so the policy of every round, BC's included, is run on
+`DAggerConfig.val_episodes` validation scenes and the best one is kept (`select_round`; DAgger's "best policy
+on validation", Ross et al. 2011). The validation scenes are neither the evaluation's nor any round's."""
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from maptca.eval.rollout import evaluate_policy
 from maptca.policy.action import PER_ARM
 from maptca.policy.features import WindowBuffer, active_row, arm_rows
 from maptca.policy.runtime import PolicyEnvSpec
@@ -55,10 +61,14 @@ class DAggerConfig:
     demo_repeat: int = 2      # each demo sample counts this many times in the retraining set
     seed0: int = 10_000       # round r's scenes: seeds seed0 + 1000 (r - 1), ... (apart from the evaluation's 20000s)
     stall_factor: float = 1.5  # an arm is labelled until it has been on its step this many times the demos' longest
+    val_episodes: int = 25    # validation scenes each round's policy runs to pick the best (0: keep the last)
+    val_seed0: int = 30_000   # their seeds: val_seed0, ... (apart from the rounds' and the evaluation's)
 
     def __post_init__(self):
         if self.rounds < 0:
             raise ValueError(f"DAggerConfig.rounds must be >= 0; got {self.rounds!r}")
+        if self.val_episodes < 0:
+            raise ValueError(f"DAggerConfig.val_episodes must be >= 0; got {self.val_episodes!r}")
         for name in ("episodes", "num_envs", "stride", "demo_repeat"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DAggerConfig.{name} must be >= 1; got {getattr(self, name)!r}")
@@ -69,6 +79,10 @@ class DAggerConfig:
         """The scenes of DAgger round `round_` (1, 2, ...)."""
         start = self.seed0 + 1000 * (round_ - 1)
         return list(range(start, start + self.episodes))
+
+    def training_fields(self) -> dict:
+        """The fields the trainings depend on (a run key's part): the validation only picks among them."""
+        return {k: v for k, v in asdict(self).items() if not k.startswith("val_")}
 
 
 @dataclass(frozen=True)
@@ -244,16 +258,17 @@ def concat(parts: Sequence[Samples]) -> Samples:
 def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: Samples, bc: BCConfig,
                            dagger: DAggerConfig, spec: PolicyEnvSpec, oracle: KeyposeOracle, work_dir: Path,
                            key: str, metrics=None, on_epoch_end=None,
-                           num_workers: int | None = None) -> tuple[TCAPolicy, BCResult, int]:
+                           num_workers: int | None = None) -> tuple[list[TCAPolicy], BCResult, int]:
     """BC on the demos, then `dagger.rounds` rounds of: the last policy drives new scenes, the oracle labels them,
     and a fresh policy (`build()`, the same initial weights) is trained on the demos (`demo_repeat` times) plus
     every round's corrections so far.
 
     Every training resumes from its own state file in `work_dir`, and each round's corrections are kept there,
-    so an interrupted run resumes where it stopped. Returns the last policy, its history (every round's epochs
-    in one list, numbered on; a row's `dagger_round` says which training it belongs to) and the number of
-    correction samples."""
+    so an interrupted run resumes where it stopped. Returns every round's policy (BC's first), the history
+    (every round's epochs in one list, numbered on; a row's `dagger_round` says which training it belongs to)
+    and the number of correction samples."""
     history: list[dict[str, float]] = []
+    policies: list[TCAPolicy] = []
     corrections: list[Samples] = []
     resumed = 0   # the global epoch the last resumed training went on from (0: nothing resumed)
     for r in range(dagger.rounds + 1):
@@ -272,7 +287,24 @@ def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: 
             resumed = offset + result.resumed_from_epoch
         history += [{**row, "epoch": offset + row["epoch"], "dagger_round": r, "train_samples": len(train)}
                     for row in result.history]
-    return policy, BCResult(history, resumed), sum(len(c) for c in corrections)
+        policies.append(policy)
+    return policies, BCResult(history, resumed), sum(len(c) for c in corrections)
+
+
+def select_round(policies: Sequence[TCAPolicy], spec: PolicyEnvSpec, dagger: DAggerConfig,
+                 cache_dir: Path | None = None, num_workers: int | None = None) -> tuple[int, list[float]]:
+    """The round whose policy has the highest average PA success on the validation scenes (the earliest of a
+    tie: fewer corrections), and every round's; the last round, and no scores, with `val_episodes` 0."""
+    if not dagger.val_episodes or len(policies) == 1:
+        return len(policies) - 1, []
+    seeds = list(range(dagger.val_seed0, dagger.val_seed0 + dagger.val_episodes))
+    scores = [evaluate_policy(p, spec, seeds, num_envs=dagger.num_envs,
+                              num_workers=num_workers, progress=False, cache_dir=cache_dir).average_pa_success()
+              for p in policies]
+    best = int(np.argmax(scores))
+    log.info("DAgger validation (%d scenes): average PA success %s; round %d kept", len(seeds),
+             " / ".join(f"{s:.3f}" for s in scores), best)
+    return best, scores
 
 
 def _round_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeOracle, dagger: DAggerConfig,

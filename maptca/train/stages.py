@@ -23,7 +23,7 @@ from maptca.tracking import Tracker
 from maptca.train.bc import BCConfig, run_key, train_bc
 from maptca.train.build import build_policy, embed_plan
 from maptca.train.checkpoint import load_policy, save_policy
-from maptca.train.dagger import DAggerConfig, KeyposeOracle, train_with_corrections
+from maptca.train.dagger import DAggerConfig, KeyposeOracle, select_round, train_with_corrections
 from maptca.train.dappo import DAPPOConfig, train_dappo
 from maptca.train.demos import body_names, load_lh_demo, split_episodes, to_samples
 from maptca.viz.plots import plot_curves
@@ -118,7 +118,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     train = to_samples(train_eps, W, S)
     val = to_samples(val_eps, W, S) if val_eps else train.take(slice(0, 0))
     key = run_key(config, data.fingerprint, json.dumps(policy.config.to_dict()), str(val_fraction),
-                  *([json.dumps(asdict(dagger))] if dagger.rounds else []))
+                  *([json.dumps(dagger.training_fields())] if dagger.rounds else []))
     work_dir.mkdir(parents=True, exist_ok=True)
     params = {**asdict(config), **{f"tca.{k}": v for k, v in policy.config.to_dict().items()},
               **({f"dagger.{k}": v for k, v in asdict(dagger).items()} if dagger.rounds else {}),
@@ -126,19 +126,24 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
               "train_samples": len(train), "horizon": data.horizon}
     with tracker.run(f"{run_name}/{data.partition}", tags, params, _mlflow_run_id(work_dir, key)) as run:
         (work_dir / MLFLOW_RUN_FILE).write_text(f"{key} {run.run_id}")
-        corrections = 0
+        corrections, chosen, val_scores = 0, 0, []
         if dagger.rounds:
             oracle = KeyposeOracle.fit(train_eps, to_pa_steps(data.reply), body_names(data.lh_demo_root))
-            policy, result, corrections = train_with_corrections(
+            policies, result, corrections = train_with_corrections(
                 build, train, val, config, dagger, data.env_spec(S), oracle, work_dir, key, metrics=run,
                 on_epoch_end=on_epoch_end)
+            chosen, val_scores = select_round(policies, data.env_spec(S), dagger, evaluation.cache_dir)
+            policy = policies[chosen]
+            for r, score in enumerate(val_scores):
+                run({"dagger/val_average_pa_success": score}, r)
         else:
             result = train_bc(policy, train, val, config, work_dir / STATE_FILE, key, metrics=run,
                               on_epoch_end=on_epoch_end)
         ev = evaluation.run(policy, data.env_spec(S))
         summary = {"method": "bc", "partition": data.partition, "final": result.final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "train_samples": len(train),
-                   "val_samples": len(val), "dagger_corrections": corrections, "params": params,
+                   "val_samples": len(val), "dagger_corrections": corrections, "dagger_val_pa_success": val_scores,
+                   "dagger_round_kept": chosen, "params": params,
                    "mlflow_run_id": run.run_id, "resumed_from_epoch": result.resumed_from_epoch}
         run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success(),
              "eval/sim_unstable_episodes": ev.unstable_episodes()},
