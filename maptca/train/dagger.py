@@ -12,9 +12,10 @@ The corrections label only the acting arm's dimensions; the rest of the action i
 why the demos keep their share of the data (`DAggerConfig.demo_repeat`).
 
 An arm stalled on a step (its phase clock past `DAggerConfig.stall_factor` times the demos' longest run of that
-step) is not labelled either: a stalled move yields a near-copy every kept frame until the horizon, and on lh2
-that flood (70 % of the corrections) cost the grasps more than the move gained (average PA success 0.30 against
-BC's 0.54; with the cap, 0.62).
+step) is not labelled either: a stalled move yields a near-copy every kept frame until the horizon. On lh2 seed
+1 that flood was 70 % of the corrections and the retrained policy lost both grasps (average PA success 0.30
+against BC's 0.54; with the cap, 0.62). The cap is not better everywhere (lh3 seed 0 lost its grasps with it):
+see the README's DAgger section.
 
 A retrained policy can still come out worse than BC: closed-loop success swings between trainings (lh3's
 grasps fell to 0.48 in one retraining, from 1.0), so the policy of every round, BC's included, is run on
