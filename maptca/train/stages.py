@@ -117,6 +117,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     S, W = policy.config.max_plan_steps, policy.config.window
     train = to_samples(train_eps, W, S)
     val = to_samples(val_eps, W, S) if val_eps else train.take(slice(0, 0))
+    spec = data.env_spec(S)   # the DAgger rollouts, the validation and the check all run it
     key = run_key(config, data.fingerprint, json.dumps(policy.config.to_dict()), str(val_fraction),
                   *([json.dumps(dagger.training_fields())] if dagger.rounds else []))
     work_dir.mkdir(parents=True, exist_ok=True)
@@ -130,16 +131,16 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
         if dagger.rounds:
             oracle = KeyposeOracle.fit(train_eps, to_pa_steps(data.reply), body_names(data.lh_demo_root))
             policies, result, corrections = train_with_corrections(
-                build, train, val, config, dagger, data.env_spec(S), oracle, work_dir, key, metrics=run,
+                build, train, val, config, dagger, spec, oracle, work_dir, key, metrics=run,
                 on_epoch_end=on_epoch_end)
-            chosen, val_scores = select_round(policies, data.env_spec(S), dagger, evaluation.cache_dir)
+            chosen, val_scores = select_round(policies, spec, dagger, evaluation.cache_dir)
             policy = policies[chosen]
             for r, score in enumerate(val_scores):
                 run({"dagger/val_average_pa_success": score}, r)
         else:
             result = train_bc(policy, train, val, config, work_dir / STATE_FILE, key, metrics=run,
                               on_epoch_end=on_epoch_end)
-        ev = evaluation.run(policy, data.env_spec(S))
+        ev = evaluation.run(policy, spec)
         summary = {"method": "bc", "partition": data.partition, "final": result.final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "train_samples": len(train),
                    "val_samples": len(val), "dagger_corrections": corrections, "dagger_val_pa_success": val_scores,
