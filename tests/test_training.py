@@ -533,6 +533,38 @@ def test_keypose_oracle_leaves_an_arm_stalled_on_its_step_unlabelled(lh1):
         DAggerConfig(stall_factor=0)
 
 
+def test_keypose_oracle_labels_a_push_with_the_demos_mean_trajectory_as_far_into_the_step(lh1):
+    from maptca.policy.features import active_row
+    from maptca.train.dagger import KeyposeOracle
+    from maptca.train.demos import body_names
+
+    steps, plain = _oracle(lh1)
+    # lh1 has no push: its last release is called one, so that its frames are fitted as a push's trajectory
+    i = max(j for j, s in enumerate(steps) if s.pa == "release")
+    steps = [dataclasses.replace(s, pa="push") if j == i else s for j, s in enumerate(steps)]
+    oracle = KeyposeOracle.fit(lh1.episodes, steps, body_names(lh1.data.lh_demo_root))
+    lab, nb = oracle.labels[i], oracle.n_bodies
+    k, arm = lab.arm, steps[i].arm
+    assert f"{i}:push~trajectory" in oracle.identity and oracle.identity != plain.identity
+    actives = [np.flatnonzero([active_row(p, oracle.rows[arm]) == i for p in e.progress]) for e in lh1.episodes]
+    runs = [e.action[a, 10 * k:10 * k + 10] for e, a in zip(lh1.episodes, actives)]
+    assert lab.trajectory.shape == (max(len(r) for r in runs), 10) and lab.ref_body is None
+    e, t0 = lh1.episodes[0], actives[0][0]
+    anchors = {j: oracle.anchor(j, e.va[t0]) for j in oracle.labels}
+    assert oracle.anchor(i, e.va[t0]) is None
+    for tau in (0, min(len(r) for r in runs) // 2, len(lab.trajectory) - 1, len(lab.trajectory) + 5):
+        frame = e.va[t0].copy()
+        frame[7 * nb + 1 + k] = tau / 100   # the arm's phase clock (CLOCK_SCALE steps per unit)
+        label = oracle.label(frame, e.progress[t0], anchors)
+        # by hand: the demos' mean action that far into the step, a shorter demo holding its last; past the
+        # longest, the end
+        expected = np.mean([r[min(tau, len(r) - 1)] for r in runs], 0)
+        assert np.allclose(label[10 * k:10 * k + 10], expected, atol=1e-5), tau
+    frame[7 * nb + 1 + k] = 1.51 * lab.longest
+    label = oracle.label(frame, e.progress[t0], anchors, stall_factor=1.5)
+    assert label is None or np.isnan(label[10 * k:10 * k + 10]).all()   # stalled
+
+
 def test_bc_loss_leaves_out_unlabelled_action_entries(lh1):
     from maptca.train.bc import bc_loss
     from maptca.train.demos import Samples

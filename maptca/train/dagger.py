@@ -1,14 +1,22 @@
-"""DAgger with a keypose oracle: the BC policy drives new scenes, and the frames where an arm lifts, moves or
-releases are labelled with the pose the demos rest at for that step, taken relative to the body the step is
-about. BC is then retrained from fresh weights on the demos plus these corrections.
+"""DAgger with a keypose oracle: the BC policy drives new scenes, and the frames where an arm lifts, moves, tilts
+or releases are labelled with the pose the demos rest at for that step, taken relative to the body the step is
+about; the frames of a push with the demos' mean trajectory of the step at the same time into it. BC is then
+retrained from fresh weights on the demos plus these corrections.
 
 Why: with a few demos that share one timeline, a cloned policy keys its decisions to the time and to where the
 objects are, and fails at the same steps on every seed (the second move lowers near the bowl; the release waits
 for the demos' time of day). The labels of those steps are almost a function of one body's pose (they vary by
 0.1-0.5 cm across the 16 demos of a task), so an oracle can label the states the policy actually reaches.
 
+A push is not a rest pose: the demos withdraw the hand behind the object, close it into a fist and drive it
+through the object to where the reward's region is (the closed drawer, a zone), which is fixed in the scene. So
+its label is the demos' mean target at the same phase-clock time into the step, in world coordinates. From the
+states lh2_unseen's BC policy reaches (it skips the withdrawal, pushes the drawer half-way and drags it back
+open: 0 of 25 pushes), that trajectory closed the drawer in 6 of 6 scenes; taken relative to the drawer where
+the step began, in 2 of 6 (the policy had moved it before).
+
 The corrections label only the acting arm's dimensions; the rest of the action is NaN, and BC's loss skips it
-(`maptca.train.bc.bc_loss`). Grasps, tilts and pushes have no oracle: their frames are not labelled, which is
+(`maptca.train.bc.bc_loss`). Grasps, holds and pulls have no oracle: their frames are not labelled, which is
 why the demos keep their share of the data (`DAggerConfig.demo_repeat`).
 
 An arm stalled on a step (its phase clock past `DAggerConfig.stall_factor` times the demos' longest run of that
@@ -35,7 +43,7 @@ from tqdm import tqdm
 
 from maptca.eval.rollout import evaluate_policy
 from maptca.policy.action import PER_ARM
-from maptca.policy.features import WindowBuffer, active_row, arm_rows
+from maptca.policy.features import CLOCK_SCALE, WindowBuffer, active_row, arm_rows
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.robot import ARMS
@@ -46,8 +54,9 @@ from maptca.train.demos import DemoEpisode, Samples
 
 log = logging.getLogger(__name__)
 
-ORACLE_PAS = ("lift", "move", "release")
-HOLD_CLOSURE = 1.0        # a lift or a move carries the object: the hand stays closed
+ORACLE_PAS = ("lift", "move", "tilt", "release", "push")
+TRAJECTORY_PAS = ("push",)   # labelled with the demos' mean trajectory, the others with one pose
+HOLD_CLOSURE = 1.0        # a lift, a move or a tilt carries the object: the hand stays closed
 OPEN_MARGIN = 0.005       # m: a release opens once the object is this close above the height the demos opened at
 
 
@@ -100,6 +109,7 @@ class StepLabel:
     longest: float           # the demos' longest run of the step, as the arm's phase clock (VA units)
     released_body: int | None = None   # a release: the object let go, whose height sets the closure
     open_height: float = 0.0           # a release: the object's height above the reference where the demos opened
+    trajectory: np.ndarray | None = None   # a push: (L, PER_ARM) the demos' mean action at each step frame, world
 
 
 def _body_xyz(va: np.ndarray, body: int) -> np.ndarray:
@@ -113,7 +123,8 @@ def _clock(va: np.ndarray, n_bodies: int, arm: int) -> np.ndarray:
 
 
 class KeyposeOracle:
-    """Per plan step of a lift, move or release, the pose the demos rest at, relative to the step's body."""
+    """Per plan step of a lift, move, tilt or release, the pose the demos rest at, relative to the step's body;
+    per push, the demos' mean trajectory."""
 
     def __init__(self, labels: dict[int, StepLabel], steps: Sequence, n_bodies: int):
         self.labels = labels
@@ -124,7 +135,9 @@ class KeyposeOracle:
     def fit(cls, episodes: Sequence[DemoEpisode], steps: Sequence, bodies: Sequence[str]) -> "KeyposeOracle":
         """From demo episodes whose actions are the relabelled goals (`maptca.train.demos.relabel_goals`): the
         label of a step's first frame is where the arm comes to rest, as an offset from the lifted object where
-        the lift began, or from the move's or release's target body (absolute when the target is not observed).
+        the lift began, or from the move's, tilt's or release's target body (absolute when the target is not
+        observed). A push's label is the mean over the demos of the arm's action (pose and closure) at each frame
+        of the step, a demo shorter than the longest holding its last; its `offset` and `rotation` are the end's.
 
         Args:
             steps: the plan steps (`maptca.sim.plans.PAStep`: arm, pa, body, target).
@@ -137,14 +150,18 @@ class KeyposeOracle:
             if s.pa not in ORACLE_PAS:
                 continue
             k = ARMS.index(s.arm)
-            ref = index.get(s.body) if s.pa == "lift" else index.get(s.target)
-            offsets, rotations, opened, longest = [], [], [], 0.0
+            if s.pa in TRAJECTORY_PAS:
+                ref = None
+            else:
+                ref = index.get(s.body) if s.pa == "lift" else index.get(s.target)
+            offsets, rotations, opened, runs, longest = [], [], [], [], 0.0
             for e in episodes:
                 active = np.flatnonzero([active_row(p, rows[s.arm]) == i for p in e.progress])
                 if not len(active):
                     continue
                 t0 = active[0]
                 longest = max(longest, float(_clock(e.va[active], len(bodies), k).max()))
+                runs.append(e.action[active, k * PER_ARM:(k + 1) * PER_ARM])
                 label = e.action[t0, k * PER_ARM:k * PER_ARM + PER_ARM - 1]
                 origin = _body_xyz(e.va[t0], ref) if ref is not None else np.zeros(3)
                 offsets.append(label[:3] - origin)
@@ -157,10 +174,24 @@ class KeyposeOracle:
                 raise ValueError(f"KeyposeOracle: plan step {i} ({s.arm} {s.pa} {s.body}) is active in no demo")
             if s.pa == "release" and not opened:
                 raise ValueError(f"KeyposeOracle: plan step {i} ({s.arm} release {s.body}) opens the hand in no demo")
+            if s.pa in TRAJECTORY_PAS:
+                n = max(len(r) for r in runs)
+                padded = np.stack([np.concatenate([r, np.repeat(r[-1:], n - len(r), 0)]) for r in runs])
+                trajectory = padded.mean(0)
+                labels[i] = StepLabel(k, s.pa, None, trajectory[-1, :3], trajectory[-1, 3:PER_ARM - 1],
+                                      padded[:, :, :3].std(0).max(0), longest, trajectory=trajectory)
+                continue
             labels[i] = StepLabel(k, s.pa, ref, np.mean(offsets, 0), np.mean(rotations, 0), np.std(offsets, 0),
                                   longest, index[s.body] if s.pa == "release" else None,
                                   float(np.mean(opened)) if opened else 0.0)
         return cls(labels, steps, len(bodies))
+
+    @property
+    def identity(self) -> str:
+        """What the oracle labels, for the run keys of the corrections and the trainings on them: its plan
+        steps and how each is labelled (the labels' values follow from the demos, which the keys hold)."""
+        return ",".join(f"{i}:{lab.pa}{'~trajectory' if lab.trajectory is not None else ''}"
+                        for i, lab in sorted(self.labels.items()))
 
     def label(self, va: np.ndarray, progress: np.ndarray, anchors: dict[int, np.ndarray],
               stall_factor: float = float("inf")) -> np.ndarray | None:
@@ -178,7 +209,13 @@ class KeyposeOracle:
                 continue
             lab = self.labels[i]
             k = lab.arm
-            if _clock(va, self.n_bodies, k) > stall_factor * lab.longest:
+            clock = _clock(va, self.n_bodies, k)
+            if clock > stall_factor * lab.longest:
+                continue
+            if lab.trajectory is not None:   # the demos' mean action as far into the step
+                out[k * PER_ARM:(k + 1) * PER_ARM] = lab.trajectory[min(int(round(clock * CLOCK_SCALE)),
+                                                                        len(lab.trajectory) - 1)]
+                labelled = True
                 continue
             if lab.pa == "release":
                 origin = _body_xyz(va, lab.ref_body) if lab.ref_body is not None else np.zeros(3)
@@ -195,7 +232,7 @@ class KeyposeOracle:
     def anchor(self, step: int | None, va: np.ndarray) -> np.ndarray | None:
         """The reference position a lift or move keeps for its whole step, read at its first frame."""
         lab = self.labels.get(step)
-        if lab is None or lab.pa == "release":
+        if lab is None or lab.pa == "release" or lab.trajectory is not None:
             return None
         return _body_xyz(va, lab.ref_body).copy() if lab.ref_body is not None else np.zeros(3)
 
@@ -273,16 +310,17 @@ def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: 
     corrections: list[Samples] = []
     resumed = 0   # the global epoch the last resumed training went on from (0: nothing resumed)
     for r in range(dagger.rounds + 1):
+        # a round's corrections, and so its training, depend on what the oracle labels; BC's (round 0) does not
+        round_key = f"{key}/round{r}" + (f"/{oracle.identity}" if r else "")
         if r > 0:   # the last policy drives round r's scenes
             path = work_dir / f"corrections_round{r}.pt"
-            corrections.append(_round_corrections(policy, spec, oracle, dagger, r, path, f"{key}/round{r}",
-                                                  num_workers))
+            corrections.append(_round_corrections(policy, spec, oracle, dagger, r, path, round_key, num_workers))
         policy = build()
         train = demos if r == 0 else concat([demos] * dagger.demo_repeat + corrections)
         offset = len(history)
         sink = None if metrics is None else (lambda row, epoch, o=offset: metrics(row, o + epoch))
         done = None if on_epoch_end is None else (lambda epoch, o=offset: on_epoch_end(o + epoch))
-        result = train_bc(policy, train, val, bc, work_dir / f"training_state_round{r}.pt", f"{key}/round{r}",
+        result = train_bc(policy, train, val, bc, work_dir / f"training_state_round{r}.pt", round_key,
                           metrics=sink, on_epoch_end=done)
         if result.resumed_from_epoch:
             resumed = offset + result.resumed_from_epoch

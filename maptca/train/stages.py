@@ -125,11 +125,14 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
               **({f"dagger.{k}": v for k, v in asdict(dagger).items()} if dagger.rounds else {}),
               "val_fraction": val_fraction, "train_episodes": len(train_eps), "val_episodes": len(val_eps),
               "train_samples": len(train), "horizon": data.horizon}
-    with tracker.run(f"{run_name}/{data.partition}", tags, params, _mlflow_run_id(work_dir, key)) as run:
-        (work_dir / MLFLOW_RUN_FILE).write_text(f"{key} {run.run_id}")
+    oracle = (KeyposeOracle.fit(train_eps, to_pa_steps(data.reply), body_names(data.lh_demo_root))
+              if dagger.rounds else None)
+    # a changed oracle retrains the DAgger rounds (`train_with_corrections`): that is a new MLflow run
+    mlflow_key = f"{key}/{oracle.identity}" if oracle else key
+    with tracker.run(f"{run_name}/{data.partition}", tags, params, _mlflow_run_id(work_dir, mlflow_key)) as run:
+        (work_dir / MLFLOW_RUN_FILE).write_text(f"{mlflow_key} {run.run_id}")
         corrections, chosen, val_scores = 0, 0, []
-        if dagger.rounds:
-            oracle = KeyposeOracle.fit(train_eps, to_pa_steps(data.reply), body_names(data.lh_demo_root))
+        if oracle is not None:
             policies, result, corrections = train_with_corrections(
                 build, train, val, config, dagger, spec, oracle, work_dir, key, metrics=run,
                 on_epoch_end=on_epoch_end)
