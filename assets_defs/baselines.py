@@ -13,7 +13,7 @@ from assets_defs.lh_demo import LHDemoConfig, collect_demos_until, lh_dataset_ch
 from assets_defs.partitions import task_partitions
 from assets_defs.resources import Storage
 from assets_defs.training import (BC_MODULES, DAPPO_MODULES, BCCheckpointConfig, DAPPOCheckpointConfig,
-                                  bc_settings, checkpoint_eval, dagger_settings, policy_file_check, ppo_settings,
+                                  bc_settings, checkpoint_eval, dagger_settings, dappo_validation, policy_file_check, ppo_settings,
                                   training_metadata, training_tags)
 from maptca.sim.tasks import TASKS
 
@@ -88,6 +88,7 @@ def _train_baseline(context: AssetExecutionContext, config: BaselineCheckpointCo
                               storage.path("work", asset_name, task, "dappo"), tracker,
                               training_tags(context, method, BASELINE_CODE_VERSION),
                               checkpoint_eval(config.dappo, storage), run_name=asset_name,
+                              validation=dappo_validation(config.dappo, storage),
                               on_iteration_end=lambda i: context.log.info(
                                   f"{method} DA-PPO iteration {i}/{config.dappo.iterations}"))
     context.log.info(f"{method} {task}: BC PA success {bc_summary['eval']['average_pa_success']:.2f}, "

@@ -31,7 +31,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "lh_demo": {"config": {"demos": 16, "max_tries": 40}},
         "bc_checkpoint": {"config": {"epochs": 25, "window": 8, "d_model": 128, "lh_layers": 2, "threads": 2,
                                      "eval_episodes": 25, "eval_envs": 25, "dagger_rounds": 1}},
-        "dappo_checkpoint": {"config": {"iterations": 5, "num_envs": 8, "eval_episodes": 25, "eval_envs": 25}},
+        "dappo_checkpoint": {"config": {"iterations": 5, "num_envs": 8, "eval_episodes": 25, "eval_envs": 25,
+                                        "val_episodes": 25}},
     }},
     # the paper's scale: 500 parallel envs (a GPU box: add --set dappo_checkpoint.device=cuda), 50 LH demos
     "paper": {"ops": {
@@ -59,6 +60,9 @@ def _with_baselines(ops: dict[str, Any], evaluation: dict[str, Any], check_episo
         # DAgger (not in the paper) is MAP-TCA's only: the baselines train as published; it would double the
         # added training time (their config can switch it on: --set tca_checkpoint.bc.dagger_rounds=1)
         ops[name]["config"]["bc"].pop("dagger_rounds", None)
+        # so is DA-PPO's validation against BC (with no DAgger validation in the cache, it would cost them two
+        # evaluations a task): their DA-PPO policy is kept, as published
+        ops[name]["config"]["dappo"].pop("val_episodes", None)
     ops["eval_report"] = {"config": evaluation}
     return ops
 

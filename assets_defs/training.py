@@ -42,6 +42,7 @@ def _device(v: str) -> str:
 # The first seed of eval_report's episodes, which the checkpoints' own checks share: nothing is selected on a
 # check, and MAP-TCA's DA-PPO check is then the very evaluation eval_report reports (kept in the eval cache).
 EVAL_SEED = 20_000
+VAL_SEED = 30_000    # the validation scenes of DAgger's rounds and of DA-PPO against BC (apart from the evaluation's)
 
 
 class _TrainingConfig(Config):
@@ -108,6 +109,11 @@ class DAPPOCheckpointConfig(_TrainingConfig):
     target_kl: float = Field(default=0.02, ge=0, description="update epochs stop past this approximate KL (0: off)")
     explore_std_scale: float = Field(default=0.3, gt=0, description="BC's action std is multiplied by this at the "
                                      "start of DA-PPO (the rollouts' exploration)")
+    val_episodes: int = Field(default=0, ge=0, description="validation scenes (seeds from val_seed) that BC's and "
+                              "the fine-tuned policy run; the better is the checkpoint, BC's on a tie (0: the "
+                              "fine-tuned one, unchecked)")
+    val_seed: int = Field(default=VAL_SEED, description="first seed of the validation scenes (DAgger's: BC's "
+                          "scores come from the evaluation cache)")
 
 
 def checkpoint_eval(config: _TrainingConfig, storage: Storage):
@@ -116,6 +122,14 @@ def checkpoint_eval(config: _TrainingConfig, storage: Storage):
 
     return CheckpointEval(config.eval_episodes, config.eval_seed, config.eval_envs,
                           cache_dir=storage.path("eval_cache"))
+
+
+def dappo_validation(config: DAPPOCheckpointConfig, storage: Storage):
+    """The validation that decides between BC's and DA-PPO's policy (None: none), on the check's envs."""
+    from maptca.train.stages import CheckpointEval
+
+    return (CheckpointEval(config.val_episodes, config.val_seed, config.eval_envs, cache_dir=storage.path("eval_cache"))
+            if config.val_episodes else None)
 
 
 def bc_settings(config: BCCheckpointConfig, **sizes):
@@ -134,7 +148,8 @@ def dagger_settings(config: BCCheckpointConfig):
 
     return DAggerConfig(rounds=config.dagger_rounds, episodes=config.dagger_episodes, num_envs=config.dagger_envs,
                         stride=config.dagger_stride, demo_repeat=config.dagger_demo_repeat,
-                        stall_factor=config.dagger_stall_factor, val_episodes=config.dagger_val_episodes)
+                        stall_factor=config.dagger_stall_factor, val_episodes=config.dagger_val_episodes,
+                        val_seed0=VAL_SEED)
 
 
 def ppo_settings(config: DAPPOCheckpointConfig):
@@ -180,6 +195,8 @@ def training_metadata(summary: dict, out: Path) -> dict:
         "pa_success": MetadataValue.md("\n".join(rows)),
         **({"dagger_val_pa_success": [round(v, 3) for v in summary["dagger_val_pa_success"]],
             "dagger_round_kept": summary["dagger_round_kept"]} if summary.get("dagger_val_pa_success") else {}),
+        **({"val_pa_success": MetadataValue.json({k: round(v, 3) for k, v in summary["val_pa_success"].items()}),
+            "kept": summary["kept"]} if summary.get("val_pa_success") else {}),
         "training_curves": MetadataValue.md(f"![curves](data:image/png;base64,{base64.b64encode(png).decode()})"),
     }
 
@@ -223,7 +240,8 @@ def dappo_checkpoint(context: AssetExecutionContext, config: DAPPOCheckpointConf
     summary = run_dappo_stage(data, bc_dir, ppo, out, storage.path("work", "dappo_checkpoint", partition),
                               storage.tracker(partition), training_tags(context, "MAP-TCA", DAPPO_CODE_VERSION),
                               checkpoint_eval(config, storage),
-                              on_iteration_end=lambda i: context.log.info(f"DA-PPO iteration {i}/{config.iterations}"))
+                              on_iteration_end=lambda i: context.log.info(f"DA-PPO iteration {i}/{config.iterations}"),
+                              validation=dappo_validation(config, storage))
     context.log.info(f"DA-PPO {partition}: PA success {summary['eval']['average_pa_success']:.2f}")
     return MaterializeResult(metadata=training_metadata(summary, out))
 

@@ -57,6 +57,23 @@ def test_dagger_is_map_tcas_at_the_default_preset_and_the_baselines_train_as_pub
     assert BCCheckpointConfig(**run_config("smoke")["ops"]["bc_checkpoint"]["config"]).dagger_rounds == 0
 
 
+def test_dappo_validates_against_bc_for_map_tca_at_the_default_preset_only():
+    from assets_defs.baselines import BaselineCheckpointConfig
+    from assets_defs.resources import Storage
+    from assets_defs.training import (VAL_SEED, BCCheckpointConfig, DAPPOCheckpointConfig, dagger_settings,
+                                      dappo_validation)
+
+    ops = run_config("default")["ops"]
+    config = DAPPOCheckpointConfig(**ops["dappo_checkpoint"]["config"])
+    validation = dappo_validation(config, Storage(root="/nonexistent"))
+    # DAgger's validation scenes: BC's scores on them are in the evaluation cache
+    assert (validation.episodes, validation.seed0) == (25, VAL_SEED)
+    assert dagger_settings(BCCheckpointConfig(**ops["bc_checkpoint"]["config"])).val_seed0 == VAL_SEED
+    for name in ("tca_checkpoint", "damat_checkpoint"):
+        assert BaselineCheckpointConfig(**ops[name]["config"]).dappo.val_episodes == 0, name
+    assert DAPPOCheckpointConfig(**run_config("smoke")["ops"]["dappo_checkpoint"]["config"]).val_episodes == 0
+
+
 def test_storage_writes_atomically(tmp_path):
     storage = Storage(root=str(tmp_path))
     with storage.atomic_dir("a", "b") as tmp:

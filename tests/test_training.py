@@ -688,3 +688,38 @@ def test_bc_stage_with_dagger_logs_every_rounds_epochs_and_its_settings(lh1, tmp
     val = MlflowClient(tracking_uri=tracker.uri).get_metric_history(run.info.run_id, "dagger/val_average_pa_success")
     assert [m.value for m in sorted(val, key=lambda m: m.step)] == summary["dagger_val_pa_success"]
     assert len(val) == 2 and summary["dagger_round_kept"] == int(np.argmax(summary["dagger_val_pa_success"]))
+
+
+def test_dappo_stage_keeps_bcs_policy_when_the_fine_tuned_one_validates_no_better(dagger_runs, lh1, tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    from maptca.eval.rollout import evaluate_policy
+    from maptca.tracking import Tracker
+    from maptca.train.checkpoint import load_file, load_policy, save_policy
+    from maptca.train.stages import POLICY_FILE, STATE_FILE, CheckpointEval, run_dappo_stage
+
+    bc = dagger_runs.full   # a policy that reaches the lifts: DA-PPO can move its validation score either way
+    bc_dir = tmp_path / "bc"
+    save_policy(bc, bc_dir / POLICY_FILE, {"partition": "lh1", "horizon": lh1.data.horizon, "method": "bc"})
+    tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
+    cfg = dataclasses.replace(PPO, iterations=1, critic_warmup=0, num_workers=1)
+    validation = CheckpointEval(2, 30_000, num_envs=2, num_workers=1)
+    summary = run_dappo_stage(lh1.data, bc_dir, cfg, tmp_path / "out", tmp_path / "work", tracker, {},
+                              CheckpointEval(1, 20_000, num_envs=1, num_workers=1), validation=validation)
+    tuned = copy.deepcopy(bc)
+    tuned.load_state_dict(load_file(tmp_path / "work" / STATE_FILE)["policy"])
+    assert _changed(bc.state_dict(), tuned.state_dict())   # the fine-tuning ran
+    by_hand = {name: evaluate_policy(p, lh1.spec, [30_000, 30_001], num_envs=2, num_workers=1,
+                                     progress=False).average_pa_success() for name, p in (("bc", bc), ("dappo", tuned))}
+    assert summary["val_pa_success"] == pytest.approx(by_hand)
+    assert summary["kept"] == ("bc" if by_hand["bc"] >= by_hand["dappo"] else "dappo")
+    saved, meta = load_policy(tmp_path / "out" / POLICY_FILE)
+    assert meta["method"] == "dappo"
+    assert not _changed(saved.state_dict(), (bc if summary["kept"] == "bc" else tuned).state_dict())
+    run = MlflowClient(tracking_uri=tracker.uri).get_run(summary["mlflow_run_id"])
+    assert run.data.metrics["val/average_pa_success_bc"] == pytest.approx(by_hand["bc"])
+    assert run.data.metrics["val/average_pa_success"] == pytest.approx(by_hand["dappo"])
+    without = run_dappo_stage(lh1.data, bc_dir, cfg, tmp_path / "out2", tmp_path / "work", tracker, {},
+                              CheckpointEval(1, 20_000, num_envs=1, num_workers=1))
+    assert without["kept"] == "dappo" and without["val_pa_success"] == {}
+    assert not _changed(load_policy(tmp_path / "out2" / POLICY_FILE)[0].state_dict(), tuned.state_dict())

@@ -195,3 +195,12 @@ def trace_episodes(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int],
     finally:
         for env in envs:
             env.close()
+
+
+def best_on_validation(policies: Sequence[TCAPolicy], spec: PolicyEnvSpec, seeds: Sequence[int], num_envs: int = 8,
+                       num_workers: int | None = None, cache_dir: str | Path | None = None) -> tuple[int, list[float]]:
+    """The index of the policy with the highest average PA success on the validation `seeds` (the earliest of a
+    tie), and every policy's score."""
+    scores = [evaluate_policy(p, spec, seeds, num_envs=num_envs, num_workers=num_workers, progress=False,
+                              cache_dir=cache_dir).average_pa_success() for p in policies]
+    return int(np.argmax(scores)), scores

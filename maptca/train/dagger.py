@@ -41,7 +41,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from maptca.eval.rollout import evaluate_policy
+from maptca.eval.rollout import best_on_validation
 from maptca.policy.action import PER_ARM
 from maptca.policy.features import CLOCK_SCALE, WindowBuffer, active_row, arm_rows
 from maptca.policy.runtime import PolicyEnvSpec
@@ -337,10 +337,7 @@ def select_round(policies: Sequence[TCAPolicy], spec: PolicyEnvSpec, dagger: DAg
     if not dagger.val_episodes or len(policies) == 1:
         return len(policies) - 1, []
     seeds = list(range(dagger.val_seed0, dagger.val_seed0 + dagger.val_episodes))
-    scores = [evaluate_policy(p, spec, seeds, num_envs=dagger.num_envs,
-                              num_workers=num_workers, progress=False, cache_dir=cache_dir).average_pa_success()
-              for p in policies]
-    best = int(np.argmax(scores))
+    best, scores = best_on_validation(policies, spec, seeds, dagger.num_envs, num_workers, cache_dir)
     log.info("DAgger validation (%d scenes): average PA success %s; round %d kept", len(seeds),
              " / ".join(f"{s:.3f}" for s in scores), best)
     return best, scores

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from maptca.eval.rollout import EvalResult, evaluate_policy
+from maptca.eval.rollout import EvalResult, best_on_validation, evaluate_policy
 from maptca.io_utils import atomic_dir
 from maptca.planner.lh_demo_io import LH_META
 from maptca.planner.reward import to_pa_steps
@@ -166,8 +166,13 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
 
 def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: Path, work_dir: Path,
                     tracker: Tracker, tags: dict[str, str], evaluation: CheckpointEval,
-                    on_iteration_end=None, run_name: str = "dappo_checkpoint") -> dict:
-    """DA-PPO from the BC policy in `bc_dir`: writes policy.pt, metrics.json and curves.png to `out_dir`."""
+                    on_iteration_end=None, run_name: str = "dappo_checkpoint",
+                    validation: CheckpointEval | None = None) -> dict:
+    """DA-PPO from the BC policy in `bc_dir`: writes policy.pt, metrics.json and curves.png to `out_dir`.
+
+    With `validation`, the fine-tuned policy and BC's are run on its scenes and the checkpoint is the better
+    (BC's on a tie): DA-PPO's few iterations move the policy by about one evaluation's spread either way, and a
+    fine-tuning that validates worse is not shipped. The training is kept either way (its curves, its state)."""
     policy, meta = load_policy(bc_dir / POLICY_FILE, config.device)
     if meta.get("horizon") != data.horizon:
         raise ValueError(f"the BC policy in {bc_dir} was trained for horizon {meta.get('horizon')}, this run uses "
@@ -185,11 +190,23 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
         (work_dir / MLFLOW_RUN_FILE).write_text(f"{key} {run.run_id}")
         result = train_dappo(policy, spec, demos, config, work_dir / STATE_FILE, key, metrics=run,
                              on_iteration_end=on_iteration_end)
+        kept, val_scores = "dappo", {}
+        if validation is not None and validation.episodes:
+            bc_policy, _ = load_policy(bc_dir / POLICY_FILE, config.device)
+            best, scores = best_on_validation([bc_policy, policy], spec, eval_seeds(validation.episodes,
+                                                                                    validation.seed0),
+                                              validation.num_envs, validation.num_workers, validation.cache_dir)
+            val_scores = dict(zip(("bc", "dappo"), scores))
+            if best == 0:
+                policy, kept = bc_policy, "bc"
+            run({"val/average_pa_success_bc": scores[0], "val/average_pa_success": scores[1]}, result.global_step)
+            log.info("DA-PPO validation (%d scenes): BC %.3f, DA-PPO %.3f; %s kept", validation.episodes,
+                     scores[0], scores[1], kept)
         ev = evaluation.run(policy, spec)
         final = result.history[-1] if result.history else {}
         summary = {"method": "dappo", "partition": data.partition, "final": final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "global_step": result.global_step,
-                   "params": params, "mlflow_run_id": run.run_id,
+                   "val_pa_success": val_scores, "kept": kept, "params": params, "mlflow_run_id": run.run_id,
                    "resumed_from_iteration": result.resumed_from_iteration}
         run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success(),
              "eval/sim_unstable_episodes": ev.unstable_episodes()},
