@@ -13,8 +13,8 @@ from assets_defs.lh_demo import LHDemoConfig, collect_demos_until, lh_dataset_ch
 from assets_defs.partitions import task_partitions
 from assets_defs.resources import Storage
 from assets_defs.training import (BC_MODULES, DAPPO_MODULES, BCCheckpointConfig, DAPPOCheckpointConfig,
-                                  bc_settings, checkpoint_eval, dagger_settings, dappo_validation, policy_file_check, ppo_settings,
-                                  training_metadata, training_tags)
+                                  bc_settings, checkpoint_eval, dagger_settings, dappo_validation, policy_file_check,
+                                  ppo_settings, training_metadata, training_tags)
 from maptca.sim.tasks import TASKS
 
 TELEOP_CODE_VERSION = code_version_of("maptca.baselines.teleop", "maptca.baselines.handwritten", "maptca.planner.demo",

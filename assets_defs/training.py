@@ -78,8 +78,9 @@ class BCCheckpointConfig(_TrainingConfig):
     n_heads: int = Field(default=4, ge=1)
     lh_layers: int = Field(default=1, ge=1, description="self-attention layers of the LH context encoder")
     dagger_rounds: int = Field(default=0, ge=0, description="rounds of keypose-oracle corrections after BC "
-                               "(DAgger: the policy drives new scenes, lifts, moves and releases are labelled with "
-                               "the demos' rest pose for the step; 0: plain BC)")
+                               "(DAgger: the policy drives new scenes, lifts, moves, tilts and releases are "
+                               "labelled with the demos' rest pose for the step, pushes with their mean trajectory; "
+                               "0: plain BC)")
     dagger_episodes: int = Field(default=48, ge=1, description="scenes the policy drives per DAgger round")
     dagger_envs: int = Field(default=24, ge=1, description="parallel envs of the DAgger rollouts")
     dagger_stride: int = Field(default=2, ge=1, description="every n-th labelled frame is kept")
