@@ -117,20 +117,21 @@ class DAPPOCheckpointConfig(_TrainingConfig):
                           "scores come from the evaluation cache)")
 
 
-def checkpoint_eval(config: _TrainingConfig, storage: Storage):
-    """The closed-loop check a training config asks for, its results kept in the storage's eval cache."""
+def _cached_eval(storage: Storage, episodes: int, seed: int, envs: int):
+    """A closed-loop evaluation on seeds from `seed`, its results kept in the storage's eval cache."""
     from maptca.train.stages import CheckpointEval
 
-    return CheckpointEval(config.eval_episodes, config.eval_seed, config.eval_envs,
-                          cache_dir=storage.path("eval_cache"))
+    return CheckpointEval(episodes, seed, envs, cache_dir=storage.path("eval_cache"))
+
+
+def checkpoint_eval(config: _TrainingConfig, storage: Storage):
+    """The closed-loop check a training config asks for."""
+    return _cached_eval(storage, config.eval_episodes, config.eval_seed, config.eval_envs)
 
 
 def dappo_validation(config: DAPPOCheckpointConfig, storage: Storage):
     """The validation that decides between BC's and DA-PPO's policy (None: none), on the check's envs."""
-    from maptca.train.stages import CheckpointEval
-
-    return (CheckpointEval(config.val_episodes, config.val_seed, config.eval_envs, cache_dir=storage.path("eval_cache"))
-            if config.val_episodes else None)
+    return _cached_eval(storage, config.val_episodes, config.val_seed, config.eval_envs) if config.val_episodes else None
 
 
 def bc_settings(config: BCCheckpointConfig, **sizes):
