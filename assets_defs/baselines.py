@@ -13,8 +13,8 @@ from assets_defs.lh_demo import LHDemoConfig, collect_demos_until, lh_dataset_ch
 from assets_defs.partitions import task_partitions
 from assets_defs.resources import Storage
 from assets_defs.training import (BC_MODULES, DAPPO_MODULES, BCCheckpointConfig, DAPPOCheckpointConfig,
-                                  bc_settings, checkpoint_eval, dagger_settings, dappo_validation, policy_file_check,
-                                  ppo_settings, training_metadata, training_tags)
+                                  bc_settings, checkpoint_eval, dagger_settings, dagger_trainings, dappo_validation,
+                                  policy_file_check, ppo_settings, training_metadata, training_tags)
 from maptca.sim.tasks import TASKS
 
 TELEOP_CODE_VERSION = code_version_of("maptca.baselines.teleop", "maptca.baselines.handwritten", "maptca.planner.demo",
@@ -78,7 +78,7 @@ def _train_baseline(context: AssetExecutionContext, config: BaselineCheckpointCo
     bc, sizes = bc_settings(config.bc, use_context=use_context)
     bc_out, out = storage.path(asset_name, task, "bc"), final_policy(storage, asset_name, task).parent
     tracker = storage.tracker(task)
-    epochs = config.bc.epochs * (config.bc.dagger_rounds + 1)   # BC, then one training per DAgger round
+    epochs = config.bc.epochs * dagger_trainings(config.bc)
     bc_summary = run_bc_stage(data, sizes, bc, config.bc.val_fraction, bc_out, storage.path("work", asset_name, task, "bc"),
                               tracker, training_tags(context, f"{method}/bc", BASELINE_CODE_VERSION),
                               checkpoint_eval(config.bc, storage), Embedder(),

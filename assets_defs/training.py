@@ -5,6 +5,7 @@ R_LLM from the BC weights), one per scene variant, each one MLflow run."""
 import base64
 import json
 from pathlib import Path
+from typing import Optional
 
 from dagster import (AssetCheckExecutionContext, AssetCheckResult, AssetCheckSeverity, AssetExecutionContext, Config,
                      MaterializeResult, MetadataValue, asset, asset_check)
@@ -86,11 +87,13 @@ class BCCheckpointConfig(_TrainingConfig):
     dagger_stride: int = Field(default=2, ge=1, description="every n-th labelled frame is kept")
     dagger_demo_repeat: int = Field(default=2, ge=1, description="times each demo sample counts in the retraining "
                                     "set (the oracle labels no grasp: the demos keep their share)")
-    dagger_stall_factor: float = Field(default=1.5, gt=0, description="an arm is labelled until it has been on its "
-                                       "step this many times the demos' longest run of it (a stalled step would "
-                                       "flood the corrections with near-copies)")
+    dagger_stall_factors: list[Optional[float]] = Field(
+        default=[1.5], description="stall caps, one chain of DAgger rounds each: an arm is labelled until it has been "
+        "on its step this many times the demos' longest run of it (a stalled step floods the corrections with "
+        "near-copies; null: no cap). The validation picks among BC and every chain's rounds")
     dagger_val_episodes: int = Field(default=25, ge=0, description="validation scenes (seeds from 30000) that BC's "
-                                     "and every round's policy run; the best is the checkpoint (0: the last)")
+                                     "and every chain's rounds' policies run; the best is the checkpoint (0: the "
+                                     "last chain's last round)")
 
 
 class DAPPOCheckpointConfig(_TrainingConfig):
@@ -150,8 +153,13 @@ def dagger_settings(config: BCCheckpointConfig):
 
     return DAggerConfig(rounds=config.dagger_rounds, episodes=config.dagger_episodes, num_envs=config.dagger_envs,
                         stride=config.dagger_stride, demo_repeat=config.dagger_demo_repeat,
-                        stall_factor=config.dagger_stall_factor, val_episodes=config.dagger_val_episodes,
+                        stall_factors=tuple(config.dagger_stall_factors), val_episodes=config.dagger_val_episodes,
                         val_seed0=VAL_SEED)
+
+
+def dagger_trainings(config: BCCheckpointConfig) -> int:
+    """The trainings of a BC stage: BC's, then one per DAgger round of each stall cap's chain."""
+    return 1 + config.dagger_rounds * len(config.dagger_stall_factors)
 
 
 def ppo_settings(config: DAPPOCheckpointConfig):
@@ -195,12 +203,20 @@ def training_metadata(summary: dict, out: Path) -> dict:
         "eval_episodes": ev["episodes"],
         "eval_sim_unstable_episodes": ev["sim_unstable_episodes"],
         "pa_success": MetadataValue.md("\n".join(rows)),
-        **({"dagger_val_pa_success": [round(v, 3) for v in summary["dagger_val_pa_success"]],
-            "dagger_round_kept": summary["dagger_round_kept"]} if summary.get("dagger_val_pa_success") else {}),
+        **(_dagger_metadata(summary) if summary.get("dagger_val_pa_success") else {}),
         **({"val_pa_success": MetadataValue.json({k: round(v, 3) for k, v in summary["val_pa_success"].items()}),
             "kept": summary["kept"]} if summary.get("val_pa_success") else {}),
         "training_curves": MetadataValue.md(f"![curves](data:image/png;base64,{base64.b64encode(png).decode()})"),
     }
+
+
+def _dagger_metadata(summary: dict) -> dict:
+    """Per candidate of the DAgger validation (BC, each chain's rounds): its score and corrections; the kept one."""
+    names = summary["dagger_candidates"]
+    return {"dagger_val_pa_success": MetadataValue.json(dict(zip(names, (round(v, 3) for v in
+                                                                      summary["dagger_val_pa_success"])))),
+            "dagger_corrections": MetadataValue.json(dict(zip(names, summary["dagger_corrections"]))),
+            "dagger_kept": summary["dagger_kept"]}
 
 
 @asset(partitions_def=variant_partitions, code_version=BC_CODE_VERSION, group_name="policy",
@@ -214,7 +230,7 @@ def bc_checkpoint(context: AssetExecutionContext, config: BCCheckpointConfig, st
     data = _task_data(storage, partition, config.horizon_factor)
     bc, sizes = bc_settings(config)
     out = storage.path("bc_checkpoint", partition)
-    epochs = config.epochs * (config.dagger_rounds + 1)   # BC, then one training per DAgger round
+    epochs = config.epochs * dagger_trainings(config)
     summary = run_bc_stage(data, sizes, bc, config.val_fraction, out, storage.path("work", "bc_checkpoint", partition),
                            storage.tracker(partition), training_tags(context, "MAP-TCA/bc", BC_CODE_VERSION),
                            checkpoint_eval(config, storage), Embedder(),

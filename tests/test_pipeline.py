@@ -50,10 +50,15 @@ def test_dagger_is_map_tcas_at_the_default_preset_and_the_baselines_train_as_pub
     from assets_defs.baselines import BaselineCheckpointConfig
     from assets_defs.training import BCCheckpointConfig
 
+    from assets_defs.training import dagger_settings, dagger_trainings
+
     ops = run_config("default")["ops"]
-    assert BCCheckpointConfig(**ops["bc_checkpoint"]["config"]).dagger_rounds == 1
+    bc = BCCheckpointConfig(**ops["bc_checkpoint"]["config"])
+    # a capped and an uncapped chain, the validation picking among them and BC
+    assert bc.dagger_rounds == 1 and dagger_settings(bc).stall_factors == (1.5, None) and dagger_trainings(bc) == 3
     for name in ("tca_checkpoint", "damat_checkpoint"):
-        assert BaselineCheckpointConfig(**ops[name]["config"]).bc.dagger_rounds == 0, name
+        baseline = BaselineCheckpointConfig(**ops[name]["config"]).bc
+        assert baseline.dagger_rounds == 0 and dagger_trainings(baseline) == 1, name
     assert BCCheckpointConfig(**run_config("smoke")["ops"]["bc_checkpoint"]["config"]).dagger_rounds == 0
 
 

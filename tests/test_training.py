@@ -529,8 +529,10 @@ def test_keypose_oracle_leaves_an_arm_stalled_on_its_step_unlabelled(lh1):
             label = oracle.label(frame, e.progress[t0], anchors, stall_factor=1.5)
             block = None if label is None else label[10 * k:10 * k + 10]
             assert (block is not None and np.isfinite(block).all()) == labelled, (i, lab.pa, clock)
-    with pytest.raises(ValueError, match="stall_factor.*0"):
-        DAggerConfig(stall_factor=0)
+    for bad, match in (((0,), r"stall_factors.*> 0.*got 0"), ((), r"stall_factors.*at least one"),
+                       ((1.5, 1.5), r"stall_factors.*twice")):
+        with pytest.raises(ValueError, match=match):
+            DAggerConfig(stall_factors=bad)
 
 
 def test_keypose_oracle_labels_a_push_with_the_demos_mean_trajectory_as_far_into_the_step(lh1):
@@ -588,8 +590,8 @@ def test_bc_loss_leaves_out_unlabelled_action_entries(lh1):
 
 @pytest.fixture(scope="module")
 def dagger_runs(lh1, tmp_path_factory):
-    """BC then one DAgger round on the smoke lh1 demos, uninterrupted, and interrupted in the second training
-    (after the corrections were kept) then resumed."""
+    """BC then one DAgger round per stall cap (1.5, none) on the smoke lh1 demos, uninterrupted, and interrupted
+    in the capped chain's training (after its corrections were kept) then resumed."""
     from maptca.train.dagger import DAggerConfig, train_with_corrections
 
     tmp = tmp_path_factory.mktemp("dagger")
@@ -597,23 +599,25 @@ def dagger_runs(lh1, tmp_path_factory):
     W, S = lh1.policy.config.window, lh1.policy.config.max_plan_steps
     train, val = to_samples(lh1.episodes[:1], W, S), to_samples(lh1.episodes[1:], W, S)
     bc = BCConfig(epochs=30, batch_size=64, lr=1e-3, threads=1)   # enough for the policy to reach the lifts
-    dagger = DAggerConfig(rounds=1, episodes=2, num_envs=2, stride=2)
+    dagger = DAggerConfig(rounds=1, episodes=2, num_envs=2, stride=2, stall_factors=(1.5, None))
     build = lambda: build_policy(lh1.episodes, lh1.data.reply, embed_plan(lh1.data.reply, lh1.data.objects,
                                                                           lh1.embedder), SIZES, seed=0)
     args = (build, train, val, bc, dagger, lh1.spec, oracle)
-    fulls, ref, n = train_with_corrections(*args, tmp / "full", "key", num_workers=1)
-    full = fulls[-1]
+    fulls, candidates, ref = train_with_corrections(*args, tmp / "full", "key", num_workers=1)
+    full = fulls[1]   # the capped chain's round
     # the interrupted run's first training is the same BC: its finished state is copied in (the rollouts and the
     # second training run again)
     (tmp / "part").mkdir()
     shutil.copy(tmp / "full" / "training_state_round0.pt", tmp / "part")
     with pytest.raises(Interrupt):
         train_with_corrections(*args, tmp / "part", "key", num_workers=1, on_epoch_end=_interrupt_after(35))
-    kept = load_file(tmp / "part" / "corrections_round1.pt")
+    kept = load_file(tmp / "part" / "corrections_round1_stall1.5.pt")
     seen = []
-    resumed, res, n2 = train_with_corrections(*args, tmp / "part", "key", num_workers=1, on_epoch_end=seen.append)
-    return SimpleNamespace(full=full, fulls=fulls, ref=ref, n=n, kept=kept, resumed=resumed[-1], res=res, n2=n2,
-                           seen=seen, oracle=oracle, train=train, tmp=tmp, dagger=dagger)
+    resumed, candidates2, res = train_with_corrections(*args, tmp / "part", "key", num_workers=1,
+                                                       on_epoch_end=seen.append)
+    return SimpleNamespace(full=full, fulls=fulls, ref=ref, n=candidates[1].corrections, kept=kept,
+                           resumed=resumed, res=res, candidates=candidates, candidates2=candidates2, seen=seen,
+                           oracle=oracle, train=train, tmp=tmp, dagger=dagger, args=args)
 
 
 def test_dagger_labels_only_the_arm_on_an_oracle_step_with_the_oracles_pose(dagger_runs):
@@ -634,16 +638,52 @@ def test_dagger_labels_only_the_arm_on_an_oracle_step_with_the_oracles_pose(dagg
 
 
 def test_dagger_retrains_fresh_weights_on_demos_and_corrections_and_resumes_to_the_same_policy(dagger_runs):
-    ref, res = dagger_runs.ref, dagger_runs.res
-    assert [r["dagger_round"] for r in ref.history] == [0] * 30 + [1] * 30
-    assert [r["epoch"] for r in ref.history] == list(range(1, 61))
-    # the second training's set: the demos twice plus the corrections
-    assert ref.history[-1]["train_samples"] == 2 * len(dagger_runs.train) + dagger_runs.n
+    ref, res, candidates = dagger_runs.ref, dagger_runs.res, dagger_runs.candidates
+    assert [c.name for c in candidates] == ["bc", "round1/stall1.5", "round1/stall-none"]
+    assert [r["dagger_round"] for r in ref.history] == [0] * 30 + [1] * 60
+    assert [r["dagger_stall"] for r in ref.history] == [None] * 30 + [1.5] * 30 + [None] * 30
+    assert [r["epoch"] for r in ref.history] == list(range(1, 91))
+    # each chain's training set: the demos twice plus its own corrections
+    for c, row in zip(candidates[1:], (ref.history[59], ref.history[89])):
+        assert row["train_samples"] == 2 * len(dagger_runs.train) + c.corrections
     assert ref.history[30]["initial_train_loss"] > ref.history[29]["losses/bc_train_loss"]   # fresh weights
-    assert res.resumed_from_epoch == 35 and dagger_runs.seen == list(range(36, 61)) and dagger_runs.n2 == dagger_runs.n
-    assert res.history == ref.history
-    _assert_same_state(dagger_runs.resumed.state_dict(), dagger_runs.full.state_dict())
+    assert res.resumed_from_epoch == 35 and dagger_runs.seen == list(range(36, 91))
+    assert dagger_runs.candidates2 == candidates and res.history == ref.history
+    for resumed, full in zip(dagger_runs.resumed, dagger_runs.fulls):
+        _assert_same_state(resumed.state_dict(), full.state_dict())
     assert np.isfinite(dagger_runs.full.log_std.detach().numpy()).all()
+
+
+def test_dagger_chains_share_bcs_training_and_the_uncapped_one_labels_what_the_cap_leaves_out(dagger_runs):
+    from dataclasses import replace
+
+    from maptca.policy.features import active_row
+    from maptca.train.dagger import train_with_corrections
+
+    oracle, tmp = dagger_runs.oracle, dagger_runs.tmp
+    capped, uncapped = (load_file(tmp / "full" / f"corrections_round1_{t}.pt") for t in ("stall1.5", "stall-none"))
+    # both chains' rounds are driven by BC's policy on the same scenes: the capped corrections are the uncapped
+    # ones with every arm past 1.5 times the demos' longest run of its step unlabelled, empty frames dropped
+    clock = 7 * oracle.n_bodies + 1
+    by_hand = []
+    for va, prog, action in zip(uncapped["va"].numpy(), uncapped["progress"].numpy(), uncapped["action"].numpy()):
+        action = action.copy()
+        for arm, rows in oracle.rows.items():
+            i, k = active_row(prog, rows), ("left", "right").index(arm)
+            if i in oracle.labels and va[-1, clock + k] > 1.5 * oracle.labels[i].longest:
+                action[10 * k:10 * k + 10] = np.nan
+        if np.isfinite(action).any():
+            by_hand.append(action)
+    assert len(uncapped["action"]) >= len(capped["action"]) > 0
+    np.testing.assert_array_equal(np.array(by_hand), capped["action"].numpy())
+    # another set of caps is trained on BC's finished training (its key holds no DAgger field) and reuses a
+    # chain it shares
+    args = (*dagger_runs.args[:4], replace(dagger_runs.dagger, stall_factors=(None,)), *dagger_runs.args[5:])
+    policies, candidates, result = train_with_corrections(*args, tmp / "full", "key", num_workers=1)
+    assert [c.name for c in candidates] == ["bc", "round1/stall-none"] and candidates[1] == dagger_runs.candidates[2]
+    assert result.resumed_from_epoch == 60 and len(result.history) == 60   # both trainings were finished
+    for got, want in zip(policies, dagger_runs.fulls[::2]):
+        _assert_same_state(got.state_dict(), want.state_dict())
 
 
 def test_dagger_keeps_the_round_whose_policy_does_best_on_the_validation_scenes(dagger_runs, lh1, tmp_path):
@@ -662,7 +702,7 @@ def test_dagger_keeps_the_round_whose_policy_does_best_on_the_validation_scenes(
     assert scores == pytest.approx(by_hand) and scores[1] > scores[0] and kept == 1
     assert select_round([trained, untrained], lh1.spec, dagger, tmp_path, num_workers=1) == (0, scores[::-1])
     assert select_round([untrained, trained], lh1.spec, replace(dagger, val_episodes=0)) == (1, [])
-    assert "val_episodes" not in dagger.training_fields() and "stall_factor" in dagger.training_fields()
+    assert "val_episodes" not in dagger.training_fields() and "stall_factors" in dagger.training_fields()
 
 
 def test_bc_stage_with_dagger_logs_every_rounds_epochs_and_its_settings(lh1, tmp_path):
@@ -680,14 +720,16 @@ def test_bc_stage_with_dagger_logs_every_rounds_epochs_and_its_settings(lh1, tmp
     summary = run_bc_stage(lh1.data, SIZES, cfg, 0.5, tmp_path / "out", tmp_path / "work", tracker, {},
                            CheckpointEval(1, 10_000, num_envs=1), lh1.embedder, dagger=dagger)
     assert [r["dagger_round"] for r in summary["history"]] == [0, 0, 1, 1]
-    assert summary["dagger_corrections"] >= 0 and (tmp_path / "work" / "corrections_round1.pt").exists()
+    assert summary["dagger_candidates"] == ["bc", "round1/stall1.5"] and summary["dagger_corrections"][0] == 0
+    assert summary["dagger_corrections"][1] >= 0 and (tmp_path / "work" / "corrections_round1_stall1.5.pt").exists()
     run = MlflowClient(tracking_uri=tracker.uri).get_run(summary["mlflow_run_id"])
     assert run.data.params["dagger.rounds"] == "1" and run.data.params["dagger.demo_repeat"] == "2"
     history = MlflowClient(tracking_uri=tracker.uri).get_metric_history(run.info.run_id, "losses/bc_train_loss")
     assert sorted(m.step for m in history) == [1, 2, 3, 4]
     val = MlflowClient(tracking_uri=tracker.uri).get_metric_history(run.info.run_id, "dagger/val_average_pa_success")
     assert [m.value for m in sorted(val, key=lambda m: m.step)] == summary["dagger_val_pa_success"]
-    assert len(val) == 2 and summary["dagger_round_kept"] == int(np.argmax(summary["dagger_val_pa_success"]))
+    assert len(val) == 2 and summary["dagger_kept"] == summary["dagger_candidates"][
+        int(np.argmax(summary["dagger_val_pa_success"]))]
 
 
 def test_dappo_stage_keeps_bcs_policy_when_the_fine_tuned_one_validates_no_better(dagger_runs, lh1, tmp_path):

@@ -19,11 +19,13 @@ The corrections label only the acting arm's dimensions; the rest of the action i
 (`maptca.train.bc.bc_loss`). Grasps, holds and pulls have no oracle: their frames are not labelled, which is
 why the demos keep their share of the data (`DAggerConfig.demo_repeat`).
 
-An arm stalled on a step (its phase clock past `DAggerConfig.stall_factor` times the demos' longest run of that
-step) is not labelled either: a stalled move yields a near-copy every kept frame until the horizon. On lh2 seed
-1 that flood was 70 % of the corrections and the retrained policy lost both grasps (average PA success 0.30
-against BC's 0.54; with the cap, 0.62). The cap is not better everywhere (lh3 seed 0 lost its grasps with it):
-see the README's DAgger section.
+An arm stalled on a step (its phase clock past a stall cap times the demos' longest run of that step) is not
+labelled either: a stalled move yields a near-copy every kept frame until the horizon. On lh2 seed 1 that flood
+was 70 % of the corrections and the retrained policy lost both grasps (average PA success 0.30 against BC's 0.54;
+with the cap 1.5, 0.62). The cap is not better everywhere: on lh3 seed 0 it keeps the cup's stalled move and tilt
+untaught (validation 0.52 with the cap, 0.702 without). So each cap of `DAggerConfig.stall_factors` (None: no
+cap) is a chain of its own: its rounds collect and train on their own corrections, and the validation below picks
+among every chain's rounds and BC.
 
 A retrained policy can still come out worse than BC: closed-loop success swings between trainings (lh3's
 grasps fell to 0.48 in one retraining, from 1.0), so the policy of every round, BC's included, is run on
@@ -32,6 +34,7 @@ on validation", Ross et al. 2011). The validation scenes are neither the evaluat
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -70,7 +73,9 @@ class DAggerConfig:
     stride: int = 2           # every stride-th frame of a labelled step is kept (neighbours are near copies)
     demo_repeat: int = 2      # each demo sample counts this many times in the retraining set
     seed0: int = 10_000       # round r's scenes: seeds seed0 + 1000 (r - 1), ... (apart from the evaluation's 20000s)
-    stall_factor: float = 1.5  # an arm is labelled until it has been on its step this many times the demos' longest
+    # the stall caps, one chain of rounds each: an arm is labelled until it has been on its step this many times
+    # the demos' longest run of it (None: always)
+    stall_factors: tuple[float | None, ...] = (1.5,)
     val_episodes: int = 25    # validation scenes each round's policy runs to pick the best (0: keep the last)
     val_seed0: int = 30_000   # their seeds: val_seed0, ... (apart from the rounds' and the evaluation's)
 
@@ -82,8 +87,14 @@ class DAggerConfig:
         for name in ("episodes", "num_envs", "stride", "demo_repeat"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DAggerConfig.{name} must be >= 1; got {getattr(self, name)!r}")
-        if not self.stall_factor > 0:
-            raise ValueError(f"DAggerConfig.stall_factor must be > 0; got {self.stall_factor!r}")
+        self.stall_factors = tuple(self.stall_factors)
+        if not self.stall_factors:
+            raise ValueError("DAggerConfig.stall_factors must name at least one cap; got ()")
+        for cap in self.stall_factors:
+            if cap is not None and not cap > 0:
+                raise ValueError(f"DAggerConfig.stall_factors: a cap must be > 0 or None (no cap); got {cap!r}")
+        if len(set(self.stall_factors)) < len(self.stall_factors):
+            raise ValueError(f"DAggerConfig.stall_factors has a cap twice: {self.stall_factors!r}")
 
     def seeds(self, round_: int) -> list[int]:
         """The scenes of DAgger round `round_` (1, 2, ...)."""
@@ -93,6 +104,12 @@ class DAggerConfig:
     def training_fields(self) -> dict:
         """The fields the trainings depend on (a run key's part): the validation only picks among them."""
         return {k: v for k, v in asdict(self).items() if not k.startswith("val_")}
+
+    def chain_fields(self, cap: float | None) -> dict:
+        """The fields one chain's corrections and trainings depend on (its run keys' part): the others, with
+        its cap as `stall_factor`."""
+        return {(k if k != "stall_factors" else "stall_factor"): (v if k != "stall_factors" else cap)
+                for k, v in self.training_fields().items()}
 
 
 @dataclass(frozen=True)
@@ -194,13 +211,13 @@ class KeyposeOracle:
                         for i, lab in sorted(self.labels.items()))
 
     def label(self, va: np.ndarray, progress: np.ndarray, anchors: dict[int, np.ndarray],
-              stall_factor: float = float("inf")) -> np.ndarray | None:
+              stall_factor: float | None = None) -> np.ndarray | None:
         """The action label (A,) of one frame (va (F,), the latest VA frame; progress (S, 3)), NaN where the oracle
         has nothing to say; None when no arm is on a step it labels.
 
         `anchors`: per step, the reference body's position when the step began (`anchor`); a lift's object
         moves with the hand, so its label stays where the lift started. An arm that has been on its step longer
-        than `stall_factor` times the demos' longest run of it is not labelled (stalled)."""
+        than `stall_factor` times the demos' longest run of it is not labelled (stalled; None: no cap)."""
         out = np.full(len(ARMS) * PER_ARM, np.nan)
         labelled = False
         for arm, rows in self.rows.items():
@@ -210,7 +227,7 @@ class KeyposeOracle:
             lab = self.labels[i]
             k = lab.arm
             clock = _clock(va, self.n_bodies, k)
-            if clock > stall_factor * lab.longest:
+            if stall_factor is not None and clock > stall_factor * lab.longest:
                 continue
             if lab.trajectory is not None:   # the demos' mean action as far into the step
                 out[k * PER_ARM:(k + 1) * PER_ARM] = lab.trajectory[min(int(round(clock * CLOCK_SCALE)),
@@ -239,7 +256,7 @@ class KeyposeOracle:
 
 @torch.inference_mode()
 def collect_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeOracle, seeds: Sequence[int],
-                        num_envs: int, stride: int, stall_factor: float = float("inf"),
+                        num_envs: int, stride: int, stall_factor: float | None = None,
                         num_workers: int | None = None, progress: bool = True) -> Samples:
     """Runs the policy (its Gaussian's mean) for one episode per seed, `num_envs` at a time, and keeps every
     `stride`-th frame where the oracle labels an arm (one not stalled past `stall_factor`, `KeyposeOracle.label`):
@@ -293,67 +310,100 @@ def concat(parts: Sequence[Samples]) -> Samples:
     return Samples(*(torch.cat([getattr(p, f) for p in parts]) for f in ("va", "progress", "r_now", "action")))
 
 
+@dataclass(frozen=True)
+class Candidate:
+    """One trained policy of `train_with_corrections`: BC's (round 0, no cap) or a chain's round."""
+
+    round: int
+    stall_factor: float | None = None
+    corrections: int = 0   # the correction samples its training set held
+
+    @property
+    def name(self) -> str:
+        return "bc" if self.round == 0 else f"round{self.round}/{stall_tag(self.stall_factor)}"
+
+
+def stall_tag(cap: float | None) -> str:
+    return "stall-none" if cap is None else f"stall{cap:g}"
+
+
 def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: Samples, bc: BCConfig,
                            dagger: DAggerConfig, spec: PolicyEnvSpec, oracle: KeyposeOracle, work_dir: Path,
-                           key: str, metrics=None, on_epoch_end=None,
-                           num_workers: int | None = None) -> tuple[list[TCAPolicy], BCResult, int]:
-    """BC on the demos, then `dagger.rounds` rounds of: the last policy drives new scenes, the oracle labels them,
-    and a fresh policy (`build()`, the same initial weights) is trained on the demos (`demo_repeat` times) plus
-    every round's corrections so far.
+                           key: str, chain_keys: dict[float | None, str] | None = None, metrics=None,
+                           on_epoch_end=None, num_workers: int | None = None
+                           ) -> tuple[list[TCAPolicy], list[Candidate], BCResult]:
+    """BC on the demos, then per stall cap (`dagger.stall_factors`) a chain of `dagger.rounds` rounds of: the
+    chain's last policy (BC's first) drives new scenes, the oracle labels them under the cap, and a fresh policy
+    (`build()`, the same initial weights) is trained on the demos (`demo_repeat` times) plus every round's
+    corrections of the chain so far.
 
-    Every training resumes from its own state file in `work_dir`, and each round's corrections are kept there,
-    so an interrupted run resumes where it stopped. Returns every round's policy (BC's first), the history
-    (every round's epochs in one list, numbered on; a row's `dagger_round` says which training it belongs to)
-    and the number of correction samples."""
+    `key` identifies BC's training, which no DAgger field changes; `chain_keys[cap]` a chain's (by default `key`
+    with `dagger.chain_fields(cap)`), to which the oracle's identity and the round are added. Every training
+    resumes from its own state file in `work_dir`, and each round's corrections are kept there, so an interrupted
+    run resumes where it stopped. Returns every policy (BC's first, then each chain's rounds in order), what each
+    is (`Candidate`), and the history (every training's epochs in one list, numbered on; a row's `dagger_round`
+    and `dagger_stall` say which training it belongs to)."""
+    if chain_keys is None:
+        chain_keys = {cap: f"{key}/{json.dumps(dagger.chain_fields(cap))}" for cap in dagger.stall_factors}
     history: list[dict[str, float]] = []
-    policies: list[TCAPolicy] = []
-    corrections: list[Samples] = []
-    resumed = 0   # the global epoch the last resumed training went on from (0: nothing resumed)
-    for r in range(dagger.rounds + 1):
-        # a round's corrections, and so its training, depend on what the oracle labels; BC's (round 0) does not
-        round_key = f"{key}/round{r}" + (f"/{oracle.identity}" if r else "")
-        if r > 0:   # the last policy drives round r's scenes
-            path = work_dir / f"corrections_round{r}.pt"
-            corrections.append(_round_corrections(policy, spec, oracle, dagger, r, path, round_key, num_workers))
+    resumed = [0]   # the global epoch the last resumed training went on from (0: nothing resumed)
+
+    def train(train_set: Samples, state: str, round_key: str, candidate: Candidate) -> TCAPolicy:
         policy = build()
-        train = demos if r == 0 else concat([demos] * dagger.demo_repeat + corrections)
         offset = len(history)
-        sink = None if metrics is None else (lambda row, epoch, o=offset: metrics(row, o + epoch))
-        done = None if on_epoch_end is None else (lambda epoch, o=offset: on_epoch_end(o + epoch))
-        result = train_bc(policy, train, val, bc, work_dir / f"training_state_round{r}.pt", round_key,
-                          metrics=sink, on_epoch_end=done)
+        sink = None if metrics is None else (lambda row, epoch: metrics(row, offset + epoch))
+        done = None if on_epoch_end is None else (lambda epoch: on_epoch_end(offset + epoch))
+        result = train_bc(policy, train_set, val, bc, work_dir / state, round_key, metrics=sink, on_epoch_end=done)
         if result.resumed_from_epoch:
-            resumed = offset + result.resumed_from_epoch
-        history += [{**row, "epoch": offset + row["epoch"], "dagger_round": r, "train_samples": len(train)}
-                    for row in result.history]
-        policies.append(policy)
-    return policies, BCResult(history, resumed), sum(len(c) for c in corrections)
+            resumed[0] = offset + result.resumed_from_epoch
+        history.extend({**row, "epoch": offset + row["epoch"], "dagger_round": candidate.round,
+                        "dagger_stall": candidate.stall_factor, "train_samples": len(train_set)}
+                       for row in result.history)
+        return policy
+
+    bc_policy = train(demos, "training_state_round0.pt", f"{key}/round0", Candidate(0))
+    policies, candidates = [bc_policy], [Candidate(0)]
+    for cap in dagger.stall_factors:
+        tag, driver, corrections = stall_tag(cap), bc_policy, []
+        for r in range(1, dagger.rounds + 1):
+            # a round's corrections, and so its training, depend on what the oracle labels; BC's does not
+            round_key = f"{chain_keys[cap]}/round{r}/{oracle.identity}"
+            corrections.append(_round_corrections(driver, spec, oracle, dagger, r, cap,
+                                                  work_dir / f"corrections_round{r}_{tag}.pt", round_key, num_workers))
+            candidate = Candidate(r, cap, sum(len(c) for c in corrections))
+            driver = train(concat([demos] * dagger.demo_repeat + corrections), f"training_state_round{r}_{tag}.pt",
+                           round_key, candidate)
+            policies.append(driver)
+            candidates.append(candidate)
+    return policies, candidates, BCResult(history, resumed[0])
 
 
 def select_round(policies: Sequence[TCAPolicy], spec: PolicyEnvSpec, dagger: DAggerConfig,
                  cache_dir: Path | None = None, num_workers: int | None = None) -> tuple[int, list[float]]:
-    """The round whose policy has the highest average PA success on the validation scenes (the earliest of a
-    tie: fewer corrections), and every round's; the last round, and no scores, with `val_episodes` 0."""
+    """The index of the policy (of `train_with_corrections`'s) with the highest average PA success on the
+    validation scenes, the earliest of a tie (BC, then the chains in `stall_factors`' order: fewer corrections
+    first), and every policy's score; the last policy, and no scores, with `val_episodes` 0."""
     if not dagger.val_episodes or len(policies) == 1:
         return len(policies) - 1, []
     seeds = list(range(dagger.val_seed0, dagger.val_seed0 + dagger.val_episodes))
     best, scores = best_on_validation(policies, spec, seeds, dagger.num_envs, num_workers, cache_dir)
-    log.info("DAgger validation (%d scenes): average PA success %s; round %d kept", len(seeds),
+    log.info("DAgger validation (%d scenes): average PA success %s; policy %d kept", len(seeds),
              " / ".join(f"{s:.3f}" for s in scores), best)
     return best, scores
 
 
 def _round_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeOracle, dagger: DAggerConfig,
-                       round_: int, path: Path, key: str, num_workers: int | None) -> Samples:
-    """Round `round_`'s corrections: kept in `path` for run `key` (read back on a resumed run), else collected
-    on the round's seeds and written there atomically."""
+                       round_: int, cap: float | None, path: Path, key: str, num_workers: int | None) -> Samples:
+    """Round `round_`'s corrections under stall cap `cap`: kept in `path` for run `key` (read back on a resumed
+    run), else collected on the round's seeds and written there atomically."""
     kept = resume_state(path, key)
     if kept is not None:
         found = Samples(kept["va"], kept["progress"], kept["r_now"], kept["action"])
     else:
         found = collect_corrections(policy, spec, oracle, dagger.seeds(round_), dagger.num_envs, dagger.stride,
-                                    dagger.stall_factor, num_workers)
+                                    cap, num_workers)
         save_atomic({"run_key": key, "va": found.va, "progress": found.progress, "r_now": found.r_now,
                      "action": found.action}, path)
-    log.info("DAgger round %d: %d corrections from %d scenes", round_, len(found), dagger.episodes)
+    log.info("DAgger round %d (%s): %d corrections from %d scenes", round_, stall_tag(cap), len(found),
+             dagger.episodes)
     return found

@@ -23,7 +23,7 @@ from maptca.tracking import Tracker
 from maptca.train.bc import BCConfig, run_key, train_bc
 from maptca.train.build import build_policy, embed_plan
 from maptca.train.checkpoint import load_policy, save_policy
-from maptca.train.dagger import DAggerConfig, KeyposeOracle, select_round, train_with_corrections
+from maptca.train.dagger import Candidate, DAggerConfig, KeyposeOracle, select_round, train_with_corrections
 from maptca.train.dappo import DAPPOConfig, train_dappo
 from maptca.train.demos import body_names, load_lh_demo, split_episodes, to_samples
 from maptca.viz.plots import plot_curves
@@ -118,8 +118,9 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     train = to_samples(train_eps, W, S)
     val = to_samples(val_eps, W, S) if val_eps else train.take(slice(0, 0))
     spec = data.env_spec(S)   # the DAgger rollouts, the validation and the check all run it
-    key = run_key(config, data.fingerprint, json.dumps(policy.config.to_dict()), str(val_fraction),
-                  *([json.dumps(dagger.training_fields())] if dagger.rounds else []))
+    inputs = (data.fingerprint, json.dumps(policy.config.to_dict()), str(val_fraction))
+    key = run_key(config, *inputs)   # BC's training: no DAgger field changes it
+    chain_keys = {cap: run_key(config, *inputs, json.dumps(dagger.chain_fields(cap))) for cap in dagger.stall_factors}
     work_dir.mkdir(parents=True, exist_ok=True)
     params = {**asdict(config), **{f"tca.{k}": v for k, v in policy.config.to_dict().items()},
               **({f"dagger.{k}": v for k, v in asdict(dagger).items()} if dagger.rounds else {}),
@@ -127,27 +128,28 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
               "train_samples": len(train), "horizon": data.horizon}
     oracle = (KeyposeOracle.fit(train_eps, to_pa_steps(data.reply), body_names(data.lh_demo_root))
               if dagger.rounds else None)
-    # a changed oracle retrains the DAgger rounds (`train_with_corrections`): that is a new MLflow run
-    mlflow_key = f"{key}/{oracle.identity}" if oracle else key
+    # changed DAgger fields or a changed oracle retrain the DAgger rounds (`train_with_corrections`): a new MLflow run
+    mlflow_key = f"{key}/{json.dumps(dagger.training_fields())}/{oracle.identity}" if oracle else key
     with tracker.run(f"{run_name}/{data.partition}", tags, params, _mlflow_run_id(work_dir, mlflow_key)) as run:
         (work_dir / MLFLOW_RUN_FILE).write_text(f"{mlflow_key} {run.run_id}")
-        corrections, chosen, val_scores = 0, 0, []
+        candidates, chosen, val_scores = [Candidate(0)], 0, []
         if oracle is not None:
-            policies, result, corrections = train_with_corrections(
-                build, train, val, config, dagger, spec, oracle, work_dir, key, metrics=run,
+            policies, candidates, result = train_with_corrections(
+                build, train, val, config, dagger, spec, oracle, work_dir, key, chain_keys, metrics=run,
                 on_epoch_end=on_epoch_end)
             chosen, val_scores = select_round(policies, spec, dagger, evaluation.cache_dir)
             policy = policies[chosen]
-            for r, score in enumerate(val_scores):
-                run({"dagger/val_average_pa_success": score}, r)
+            for i, score in enumerate(val_scores):   # step: the candidate's index (BC 0, then each chain's rounds)
+                run({"dagger/val_average_pa_success": score}, i)
         else:
             result = train_bc(policy, train, val, config, work_dir / STATE_FILE, key, metrics=run,
                               on_epoch_end=on_epoch_end)
         ev = evaluation.run(policy, spec)
         summary = {"method": "bc", "partition": data.partition, "final": result.final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "train_samples": len(train),
-                   "val_samples": len(val), "dagger_corrections": corrections, "dagger_val_pa_success": val_scores,
-                   "dagger_round_kept": chosen, "params": params,
+                   "val_samples": len(val), "dagger_candidates": [c.name for c in candidates],
+                   "dagger_corrections": [c.corrections for c in candidates], "dagger_val_pa_success": val_scores,
+                   "dagger_kept": candidates[chosen].name, "params": params,
                    "mlflow_run_id": run.run_id, "resumed_from_epoch": result.resumed_from_epoch}
         run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success(),
              "eval/sim_unstable_episodes": ev.unstable_episodes()},
