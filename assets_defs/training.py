@@ -153,7 +153,7 @@ def dagger_settings(config: BCCheckpointConfig):
 
     return DAggerConfig(rounds=config.dagger_rounds, episodes=config.dagger_episodes, num_envs=config.dagger_envs,
                         stride=config.dagger_stride, demo_repeat=config.dagger_demo_repeat,
-                        stall_factors=tuple(config.dagger_stall_factors), val_episodes=config.dagger_val_episodes,
+                        stall_factors=config.dagger_stall_factors, val_episodes=config.dagger_val_episodes,
                         val_seed0=VAL_SEED)
 
 
