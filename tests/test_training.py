@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import math
 import shutil
 from types import SimpleNamespace
@@ -588,6 +589,11 @@ def test_bc_loss_leaves_out_unlabelled_action_entries(lh1):
     assert all(torch.isfinite(p.grad).all() for p in policy.parameters() if p.grad is not None)
 
 
+def _chain_keys(dagger) -> dict:
+    """Each chain's run key from its fields, as the BC stage derives them (there from the inputs' key too)."""
+    return {cap: f"key/{json.dumps(dagger.chain_fields(cap))}" for cap in dagger.stall_factors}
+
+
 @pytest.fixture(scope="module")
 def dagger_runs(lh1, tmp_path_factory):
     """BC then one DAgger round per stall cap (1.5, none) on the smoke lh1 demos, uninterrupted, and interrupted
@@ -603,18 +609,19 @@ def dagger_runs(lh1, tmp_path_factory):
     build = lambda: build_policy(lh1.episodes, lh1.data.reply, embed_plan(lh1.data.reply, lh1.data.objects,
                                                                           lh1.embedder), SIZES, seed=0)
     args = (build, train, val, bc, dagger, lh1.spec, oracle)
-    fulls, candidates, ref = train_with_corrections(*args, tmp / "full", "key", num_workers=1)
+    fulls, candidates, ref = train_with_corrections(*args, tmp / "full", "key", _chain_keys(dagger), num_workers=1)
     full = fulls[1]   # the capped chain's round
     # the interrupted run's first training is the same BC: its finished state is copied in (the rollouts and the
     # second training run again)
     (tmp / "part").mkdir()
     shutil.copy(tmp / "full" / "training_state_round0.pt", tmp / "part")
     with pytest.raises(Interrupt):
-        train_with_corrections(*args, tmp / "part", "key", num_workers=1, on_epoch_end=_interrupt_after(35))
+        train_with_corrections(*args, tmp / "part", "key", _chain_keys(dagger), num_workers=1,
+                               on_epoch_end=_interrupt_after(35))
     kept = load_file(tmp / "part" / "corrections_round1_stall1.5.pt")
     seen = []
-    resumed, candidates2, res = train_with_corrections(*args, tmp / "part", "key", num_workers=1,
-                                                       on_epoch_end=seen.append)
+    resumed, candidates2, res = train_with_corrections(*args, tmp / "part", "key", _chain_keys(dagger),
+                                                       num_workers=1, on_epoch_end=seen.append)
     return SimpleNamespace(full=full, fulls=fulls, ref=ref, n=candidates[1].corrections, kept=kept,
                            resumed=resumed, res=res, candidates=candidates, candidates2=candidates2, seen=seen,
                            oracle=oracle, train=train, tmp=tmp, dagger=dagger, args=args)
@@ -678,12 +685,39 @@ def test_dagger_chains_share_bcs_training_and_the_uncapped_one_labels_what_the_c
     np.testing.assert_array_equal(np.array(by_hand), capped["action"].numpy())
     # another set of caps is trained on BC's finished training (its key holds no DAgger field) and reuses a
     # chain it shares
-    args = (*dagger_runs.args[:4], replace(dagger_runs.dagger, stall_factors=(None,)), *dagger_runs.args[5:])
-    policies, candidates, result = train_with_corrections(*args, tmp / "full", "key", num_workers=1)
+    dagger = replace(dagger_runs.dagger, stall_factors=(None,))
+    args = (*dagger_runs.args[:4], dagger, *dagger_runs.args[5:])
+    policies, candidates, result = train_with_corrections(*args, tmp / "full", "key", _chain_keys(dagger),
+                                                          num_workers=1)
     assert [c.name for c in candidates] == ["bc", "round1/stall-none"] and candidates[1] == dagger_runs.candidates[2]
     assert result.resumed_from_epoch == 60 and len(result.history) == 60   # both trainings were finished
     for got, want in zip(policies, dagger_runs.fulls[::2]):
         _assert_same_state(got.state_dict(), want.state_dict())
+
+
+def test_a_second_dagger_round_reuses_the_first_and_is_driven_by_its_policy(dagger_runs, lh1):
+    from dataclasses import replace
+
+    from maptca.train.dagger import collect_corrections, train_with_corrections
+
+    tmp, first = dagger_runs.tmp, dagger_runs.candidates[1]
+    dagger = replace(dagger_runs.dagger, rounds=2, stall_factors=(1.5,))
+    assert _chain_keys(dagger)[1.5] == _chain_keys(dagger_runs.dagger)[1.5]   # the count of rounds is not in a key
+    args = (*dagger_runs.args[:4], dagger, *dagger_runs.args[5:])
+    policies, candidates, result = train_with_corrections(*args, tmp / "full", "key", _chain_keys(dagger),
+                                                          num_workers=1)
+    assert [c.name for c in candidates] == ["bc", "round1/stall1.5", "round2/stall1.5"] and candidates[1] == first
+    assert result.resumed_from_epoch == 60 and len(result.history) == 90   # BC's and round 1's were finished
+    for got, want in zip(policies[:2], dagger_runs.fulls[:2]):
+        _assert_same_state(got.state_dict(), want.state_dict())
+    # round 2: round 1's policy drives the round's own scenes, and the training set aggregates both rounds
+    second = load_file(tmp / "full" / "corrections_round2_stall1.5.pt")
+    by_hand = collect_corrections(dagger_runs.fulls[1], lh1.spec, dagger_runs.oracle, dagger.seeds(2),
+                                  dagger.num_envs, dagger.stride, 1.5, num_workers=1, progress=False)
+    assert len(second["action"]) == candidates[2].corrections - first.corrections > 0
+    np.testing.assert_array_equal(by_hand.action.numpy(), second["action"].numpy())
+    assert result.history[-1]["train_samples"] == 2 * len(dagger_runs.train) + candidates[2].corrections
+    assert result.history[-1]["dagger_round"] == 2
 
 
 def test_dagger_keeps_the_round_whose_policy_does_best_on_the_validation_scenes(dagger_runs, lh1, tmp_path):

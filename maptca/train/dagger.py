@@ -34,7 +34,6 @@ on validation", Ross et al. 2011). The validation scenes are neither the evaluat
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -106,10 +105,11 @@ class DAggerConfig:
         return {k: v for k, v in asdict(self).items() if not k.startswith("val_")}
 
     def chain_fields(self, cap: float | None) -> dict:
-        """The fields one chain's corrections and trainings depend on (its run keys' part): the others, with
-        its cap as `stall_factor`."""
-        return {(k if k != "stall_factors" else "stall_factor"): (v if k != "stall_factors" else cap)
-                for k, v in self.training_fields().items()}
+        """The fields one chain's corrections and trainings depend on (its run keys' part): the training fields
+        with its cap as `stall_factor`, less `rounds`: round r depends on rounds 1..r only, so adding a round
+        trains only the new one."""
+        fields = {k: v for k, v in self.training_fields().items() if k not in ("rounds", "stall_factors")}
+        return {**fields, "stall_factor": cap}
 
 
 @dataclass(frozen=True)
@@ -324,38 +324,38 @@ class Candidate:
 
 
 def stall_tag(cap: float | None) -> str:
-    return "stall-none" if cap is None else f"stall{cap:g}"
+    """A chain's name in its files and its candidates' names: the cap exactly (repr), so no two caps share one."""
+    return "stall-none" if cap is None else f"stall{cap!r}"
 
 
 def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: Samples, bc: BCConfig,
                            dagger: DAggerConfig, spec: PolicyEnvSpec, oracle: KeyposeOracle, work_dir: Path,
-                           key: str, chain_keys: dict[float | None, str] | None = None, metrics=None,
-                           on_epoch_end=None, num_workers: int | None = None
+                           key: str, chain_keys: dict[float | None, str], metrics=None, on_epoch_end=None,
+                           num_workers: int | None = None
                            ) -> tuple[list[TCAPolicy], list[Candidate], BCResult]:
     """BC on the demos, then per stall cap (`dagger.stall_factors`) a chain of `dagger.rounds` rounds of: the
     chain's last policy (BC's first) drives new scenes, the oracle labels them under the cap, and a fresh policy
     (`build()`, the same initial weights) is trained on the demos (`demo_repeat` times) plus every round's
     corrections of the chain so far.
 
-    `key` identifies BC's training, which no DAgger field changes; `chain_keys[cap]` a chain's (by default `key`
-    with `dagger.chain_fields(cap)`), to which the oracle's identity and the round are added. Every training
+    `key` identifies BC's training, which no DAgger field changes; `chain_keys[cap]` a chain's (its inputs with
+    `dagger.chain_fields(cap)`), to which the round and the oracle's identity are added. Every training
     resumes from its own state file in `work_dir`, and each round's corrections are kept there, so an interrupted
     run resumes where it stopped. Returns every policy (BC's first, then each chain's rounds in order), what each
     is (`Candidate`), and the history (every training's epochs in one list, numbered on; a row's `dagger_round`
     and `dagger_stall` say which training it belongs to)."""
-    if chain_keys is None:
-        chain_keys = {cap: f"{key}/{json.dumps(dagger.chain_fields(cap))}" for cap in dagger.stall_factors}
     history: list[dict[str, float]] = []
-    resumed = [0]   # the global epoch the last resumed training went on from (0: nothing resumed)
+    resumed = 0   # the global epoch the last resumed training went on from (0: nothing resumed)
 
     def train(train_set: Samples, state: str, round_key: str, candidate: Candidate) -> TCAPolicy:
+        nonlocal resumed
         policy = build()
         offset = len(history)
         sink = None if metrics is None else (lambda row, epoch: metrics(row, offset + epoch))
         done = None if on_epoch_end is None else (lambda epoch: on_epoch_end(offset + epoch))
         result = train_bc(policy, train_set, val, bc, work_dir / state, round_key, metrics=sink, on_epoch_end=done)
         if result.resumed_from_epoch:
-            resumed[0] = offset + result.resumed_from_epoch
+            resumed = offset + result.resumed_from_epoch
         history.extend({**row, "epoch": offset + row["epoch"], "dagger_round": candidate.round,
                         "dagger_stall": candidate.stall_factor, "train_samples": len(train_set)}
                        for row in result.history)
@@ -375,7 +375,7 @@ def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: 
                            round_key, candidate)
             policies.append(driver)
             candidates.append(candidate)
-    return policies, candidates, BCResult(history, resumed[0])
+    return policies, candidates, BCResult(history, resumed)
 
 
 def select_round(policies: Sequence[TCAPolicy], spec: PolicyEnvSpec, dagger: DAggerConfig,
