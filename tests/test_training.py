@@ -486,9 +486,11 @@ def test_keypose_oracle_gives_back_the_demos_rest_pose_and_opens_where_the_demos
 
     steps, oracle = _oracle(lh1)
     assert sorted(oracle.labels) == [i for i, s in enumerate(steps) if s.pa in ORACLE_PAS]
-    assert {s.pa for s in steps} >= {"lift", "move", "release"}
+    assert {s.pa for s in steps} >= {"grasp", "lift", "move", "release"}
     for e in lh1.episodes:
         for i, lab in oracle.labels.items():
+            if lab.trajectory is not None:   # the grasps: their own test below
+                continue
             arm = steps[i].arm
             active = np.flatnonzero([active_row(p, oracle.rows[arm]) == i for p in e.progress])
             t0, k = active[0], lab.arm
@@ -534,6 +536,37 @@ def test_keypose_oracle_leaves_an_arm_stalled_on_its_step_unlabelled(lh1):
                        ((1.5, 1.5), r"stall_factors.*twice")):
         with pytest.raises(ValueError, match=match):
             DAggerConfig(stall_factors=bad)
+
+
+def test_keypose_oracle_labels_a_grasp_with_the_demos_mean_trajectory_relative_to_the_object(lh1):
+    from maptca.policy.features import active_row
+    from maptca.train.demos import body_names
+
+    steps, oracle = _oracle(lh1)
+    nb, bodies = oracle.n_bodies, body_names(lh1.data.lh_demo_root)
+    grasps = [i for i, s in enumerate(steps) if s.pa == "grasp"]
+    assert grasps and all(f"{i}:grasp~trajectory" in oracle.identity for i in grasps)
+    for i in grasps:
+        lab, arm, body = oracle.labels[i], steps[i].arm, bodies.index(steps[i].body)
+        k = lab.arm
+        assert lab.ref_body == body
+        actives = [np.flatnonzero([active_row(p, oracle.rows[arm]) == i for p in e.progress]) for e in lh1.episodes]
+        # each demo's action relative to where the object was when its grasp began
+        runs = [e.action[a, 10 * k:10 * k + 10] - np.r_[e.va[a[0], 7 * body:7 * body + 3], np.zeros(7)]
+                for e, a in zip(lh1.episodes, actives)]
+        e, t0 = lh1.episodes[1], actives[1][0]
+        shifted = e.va[t0].copy()
+        shifted[7 * body:7 * body + 3] += (0.03, -0.02, 0.0)   # the object elsewhere: the label follows it
+        anchors = {j: oracle.anchor(j, shifted) for j in oracle.labels}   # (the other arm's too)
+        assert np.allclose(anchors[i], shifted[7 * body:7 * body + 3])
+        for tau in (0, min(len(r) for r in runs) // 2, len(lab.trajectory) + 5):
+            frame = shifted.copy()
+            frame[7 * nb + 1 + k] = tau / 100
+            label = oracle.label(frame, e.progress[t0], anchors)[10 * k:10 * k + 10]
+            expected = np.mean([r[min(tau, len(r) - 1)] for r in runs], 0) + np.r_[anchors[i], np.zeros(7)]
+            assert np.allclose(label, expected, atol=1e-5), (i, tau)
+        # the demos open the hand at the start and close it by the end
+        assert lab.trajectory[0, 9] < 0.5 < lab.trajectory[-1, 9]
 
 
 def test_keypose_oracle_labels_a_push_with_the_demos_mean_trajectory_as_far_into_the_step(lh1):
@@ -637,9 +670,13 @@ def test_dagger_labels_only_the_arm_on_an_oracle_step_with_the_oracles_pose(dagg
         for arm, rows in oracle.rows.items():
             i, k = active_row(prog, rows), ("left", "right").index(arm)
             block = action[10 * k:][:10]
-            if i in oracle.labels and va[-1, clock + k] <= 1.5 * oracle.labels[i].longest:   # (not stalled)
-                assert np.isfinite(block).all() and np.allclose(block[3:9], oracle.labels[i].rotation, atol=1e-6)
-                assert block[9] in (0.0, 1.0)
+            lab = oracle.labels.get(i)
+            if lab is not None and va[-1, clock + k] <= 1.5 * lab.longest:   # (not stalled)
+                assert np.isfinite(block).all()
+                if lab.trajectory is not None:   # a grasp: the demos' mean rotation and closure at some frame
+                    assert np.isclose(lab.trajectory[:, 3:], block[3:], atol=1e-6).all(1).any()
+                else:
+                    assert np.allclose(block[3:9], lab.rotation, atol=1e-6) and block[9] in (0.0, 1.0)
             else:
                 assert np.isnan(block).all()
 

@@ -1,7 +1,7 @@
 """DAgger with a keypose oracle: the BC policy drives new scenes, and the frames where an arm lifts, moves, tilts
 or releases are labelled with the pose the demos rest at for that step, taken relative to the body the step is
-about; the frames of a push with the demos' mean trajectory of the step at the same time into it. BC is then
-retrained from fresh weights on the demos plus these corrections.
+about; the frames of a grasp or a push with the demos' mean trajectory of the step at the same time into it. BC
+is then retrained from fresh weights on the demos plus these corrections.
 
 Why: with a few demos that share one timeline, a cloned policy keys its decisions to the time and to where the
 objects are, and fails at the same steps on every seed (the second move lowers near the bowl; the release waits
@@ -15,9 +15,16 @@ states lh2_unseen's BC policy reaches (it skips the withdrawal, pushes the drawe
 open: 0 of 25 pushes), that trajectory closed the drawer in 6 of 6 scenes; taken relative to the drawer where
 the step began, in 2 of 6 (the policy had moved it before).
 
+A grasp is a trajectory too, relative to the object where the step began (it has not moved yet): the demos come
+down over it, close the hand gradually and settle. A cloned grasp that ends 2-3 cm off that pose still counts
+(the object rises in the hand), but the lift then shakes the object loose, and the second arm's move and release
+fail with it: on lh4's test scenes 20000-20011, the oracle driving the second arm's lift, move and release from
+BC's grasps moved and released the pear in 6 and 6 of 12 (on seed 20004 it slipped out of the hand during the
+lift); driving its grasp too, in 11 and 10 of 12, and the tray push in 6 (1 without).
+
 The corrections label only the acting arm's dimensions; the rest of the action is NaN, and BC's loss skips it
-(`maptca.train.bc.bc_loss`). Grasps, holds and pulls have no oracle: their frames are not labelled, which is
-why the demos keep their share of the data (`DAggerConfig.demo_repeat`).
+(`maptca.train.bc.bc_loss`). Holds and pulls have no oracle: their frames are not labelled, which is why the
+demos keep their share of the data (`DAggerConfig.demo_repeat`).
 
 An arm stalled on a step (its phase clock past a stall cap times the demos' longest run of that step) is not
 labelled either: a stalled move yields a near-copy every kept frame until the horizon. On lh2 seed 1 that flood
@@ -56,8 +63,8 @@ from maptca.train.demos import DemoEpisode, Samples
 
 log = logging.getLogger(__name__)
 
-ORACLE_PAS = ("lift", "move", "tilt", "release", "push")
-TRAJECTORY_PAS = ("push",)   # labelled with the demos' mean trajectory, the others with one pose
+ORACLE_PAS = ("grasp", "lift", "move", "tilt", "release", "push")
+TRAJECTORY_PAS = ("grasp", "push")   # labelled with the demos' mean trajectory, the others with one pose
 HOLD_CLOSURE = 1.0        # a lift, a move or a tilt carries the object: the hand stays closed
 OPEN_MARGIN = 0.005       # m: a release opens once the object is this close above the height the demos opened at
 
@@ -126,7 +133,9 @@ class StepLabel:
     longest: float           # the demos' longest run of the step, as the arm's phase clock (VA units)
     released_body: int | None = None   # a release: the object let go, whose height sets the closure
     open_height: float = 0.0           # a release: the object's height above the reference where the demos opened
-    trajectory: np.ndarray | None = None   # a push: (L, PER_ARM) the demos' mean action at each step frame, world
+    # a grasp or a push: (L, PER_ARM) the demos' mean action at each frame of the step, its position relative to
+    # the reference body where the step began (world with no reference)
+    trajectory: np.ndarray | None = None
 
 
 def _body_xyz(va: np.ndarray, body: int) -> np.ndarray:
@@ -153,8 +162,9 @@ class KeyposeOracle:
         """From demo episodes whose actions are the relabelled goals (`maptca.train.demos.relabel_goals`): the
         label of a step's first frame is where the arm comes to rest, as an offset from the lifted object where
         the lift began, or from the move's, tilt's or release's target body (absolute when the target is not
-        observed). A push's label is the mean over the demos of the arm's action (pose and closure) at each frame
-        of the step, a demo shorter than the longest holding its last; its `offset` and `rotation` are the end's.
+        observed). A grasp's or a push's label is the mean over the demos of the arm's action (pose and closure)
+        at each frame of the step, a demo shorter than the longest holding its last, a grasp's position relative
+        to the object where the step began and a push's in the world; its `offset` and `rotation` are the end's.
 
         Args:
             steps: the plan steps (`maptca.sim.plans.PAStep`: arm, pa, body, target).
@@ -167,10 +177,10 @@ class KeyposeOracle:
             if s.pa not in ORACLE_PAS:
                 continue
             k = ARMS.index(s.arm)
-            if s.pa in TRAJECTORY_PAS:
+            if s.pa == "push":   # driven to where the reward's region is, fixed in the scene
                 ref = None
-            else:
-                ref = index.get(s.body) if s.pa == "lift" else index.get(s.target)
+            else:                # a grasp and a lift are about the object, the others about their target
+                ref = index.get(s.body) if s.pa in ("grasp", "lift") else index.get(s.target)
             offsets, rotations, opened, runs, longest = [], [], [], [], 0.0
             for e in episodes:
                 active = np.flatnonzero([active_row(p, rows[s.arm]) == i for p in e.progress])
@@ -178,9 +188,11 @@ class KeyposeOracle:
                     continue
                 t0 = active[0]
                 longest = max(longest, float(_clock(e.va[active], len(bodies), k).max()))
-                runs.append(e.action[active, k * PER_ARM:(k + 1) * PER_ARM])
-                label = e.action[t0, k * PER_ARM:k * PER_ARM + PER_ARM - 1]
                 origin = _body_xyz(e.va[t0], ref) if ref is not None else np.zeros(3)
+                run = e.action[active, k * PER_ARM:(k + 1) * PER_ARM].copy()
+                run[:, :3] -= origin
+                runs.append(run)
+                label = e.action[t0, k * PER_ARM:k * PER_ARM + PER_ARM - 1]
                 offsets.append(label[:3] - origin)
                 rotations.append(label[3:])
                 if s.pa == "release":
@@ -195,7 +207,7 @@ class KeyposeOracle:
                 n = max(len(r) for r in runs)
                 padded = np.stack([np.concatenate([r, np.repeat(r[-1:], n - len(r), 0)]) for r in runs])
                 trajectory = padded.mean(0)
-                labels[i] = StepLabel(k, s.pa, None, trajectory[-1, :3], trajectory[-1, 3:PER_ARM - 1],
+                labels[i] = StepLabel(k, s.pa, ref, trajectory[-1, :3], trajectory[-1, 3:PER_ARM - 1],
                                       padded[:, :, :3].std(0).max(0), longest, trajectory=trajectory)
                 continue
             labels[i] = StepLabel(k, s.pa, ref, np.mean(offsets, 0), np.mean(rotations, 0), np.std(offsets, 0),
@@ -232,6 +244,8 @@ class KeyposeOracle:
             if lab.trajectory is not None:   # the demos' mean action as far into the step
                 out[k * PER_ARM:(k + 1) * PER_ARM] = lab.trajectory[min(int(round(clock * CLOCK_SCALE)),
                                                                         len(lab.trajectory) - 1)]
+                if lab.ref_body is not None:
+                    out[k * PER_ARM:k * PER_ARM + 3] += anchors[i]
                 labelled = True
                 continue
             if lab.pa == "release":
@@ -247,9 +261,9 @@ class KeyposeOracle:
         return out if labelled else None
 
     def anchor(self, step: int | None, va: np.ndarray) -> np.ndarray | None:
-        """The reference position a lift or move keeps for its whole step, read at its first frame."""
+        """The reference position a grasp, lift or move keeps for its whole step, read at its first frame."""
         lab = self.labels.get(step)
-        if lab is None or lab.pa == "release" or lab.trajectory is not None:
+        if lab is None or lab.pa == "release" or (lab.trajectory is not None and lab.ref_body is None):
             return None
         return _body_xyz(va, lab.ref_body).copy() if lab.ref_body is not None else np.zeros(3)
 
