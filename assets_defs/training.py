@@ -91,6 +91,8 @@ class BCCheckpointConfig(_TrainingConfig):
         default=[1.5], description="stall caps, one chain of DAgger rounds each: an arm is labelled until it has been "
         "on its step this many times the demos' longest run of it (a stalled step floods the corrections with "
         "near-copies; null: no cap). The validation picks among BC and every chain's rounds")
+    dagger_label_grasps: bool = Field(default=False, description="the DAgger oracle labels grasps too, with the "
+        "demos' mean grasp trajectory relative to the object (on 2026-12-18 it helped lh1 and hurt lh2 and lh3)")
     dagger_val_episodes: int = Field(default=25, ge=0, description="validation scenes (seeds from 30000) that BC's "
                                      "and every chain's rounds' policies run; the best is the checkpoint (0: the "
                                      "last chain's last round)")
@@ -153,7 +155,8 @@ def dagger_settings(config: BCCheckpointConfig):
 
     return DAggerConfig(rounds=config.dagger_rounds, episodes=config.dagger_episodes, num_envs=config.dagger_envs,
                         stride=config.dagger_stride, demo_repeat=config.dagger_demo_repeat,
-                        stall_factors=config.dagger_stall_factors, val_episodes=config.dagger_val_episodes,
+                        stall_factors=config.dagger_stall_factors, label_grasps=config.dagger_label_grasps,
+                        val_episodes=config.dagger_val_episodes,
                         val_seed0=VAL_SEED)
 
 

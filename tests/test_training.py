@@ -471,13 +471,13 @@ def test_an_episode_cut_by_an_unstable_simulation_is_counted_and_kept_in_the_cac
 
 
 # --- DAgger with the keypose oracle -----------------------------------------------------------------------------
-def _oracle(lh1):
+def _oracle(lh1, label_grasps: bool = False):
     from maptca.planner.reward import to_pa_steps
     from maptca.train.dagger import KeyposeOracle
     from maptca.train.demos import body_names
 
     steps = to_pa_steps(lh1.data.reply)
-    return steps, KeyposeOracle.fit(lh1.episodes, steps, body_names(lh1.data.lh_demo_root))
+    return steps, KeyposeOracle.fit(lh1.episodes, steps, body_names(lh1.data.lh_demo_root), label_grasps)
 
 
 def test_keypose_oracle_gives_back_the_demos_rest_pose_and_opens_where_the_demos_opened(lh1):
@@ -489,8 +489,6 @@ def test_keypose_oracle_gives_back_the_demos_rest_pose_and_opens_where_the_demos
     assert {s.pa for s in steps} >= {"grasp", "lift", "move", "release"}
     for e in lh1.episodes:
         for i, lab in oracle.labels.items():
-            if lab.trajectory is not None:   # the grasps: their own test below
-                continue
             arm = steps[i].arm
             active = np.flatnonzero([active_row(p, oracle.rows[arm]) == i for p in e.progress])
             t0, k = active[0], lab.arm
@@ -542,10 +540,12 @@ def test_keypose_oracle_labels_a_grasp_with_the_demos_mean_trajectory_relative_t
     from maptca.policy.features import active_row
     from maptca.train.demos import body_names
 
-    steps, oracle = _oracle(lh1)
+    steps, oracle = _oracle(lh1, label_grasps=True)
+    _, plain = _oracle(lh1)
     nb, bodies = oracle.n_bodies, body_names(lh1.data.lh_demo_root)
     grasps = [i for i, s in enumerate(steps) if s.pa == "grasp"]
     assert grasps and all(f"{i}:grasp~trajectory" in oracle.identity for i in grasps)
+    assert not any(i in plain.labels for i in grasps) and "grasp" not in plain.identity   # opt-in
     for i in grasps:
         lab, arm, body = oracle.labels[i], steps[i].arm, bodies.index(steps[i].body)
         k = lab.arm
@@ -670,13 +670,9 @@ def test_dagger_labels_only_the_arm_on_an_oracle_step_with_the_oracles_pose(dagg
         for arm, rows in oracle.rows.items():
             i, k = active_row(prog, rows), ("left", "right").index(arm)
             block = action[10 * k:][:10]
-            lab = oracle.labels.get(i)
-            if lab is not None and va[-1, clock + k] <= 1.5 * lab.longest:   # (not stalled)
-                assert np.isfinite(block).all()
-                if lab.trajectory is not None:   # a grasp: the demos' mean rotation and closure at some frame
-                    assert np.isclose(lab.trajectory[:, 3:], block[3:], atol=1e-6).all(1).any()
-                else:
-                    assert np.allclose(block[3:9], lab.rotation, atol=1e-6) and block[9] in (0.0, 1.0)
+            if i in oracle.labels and va[-1, clock + k] <= 1.5 * oracle.labels[i].longest:   # (not stalled)
+                assert np.isfinite(block).all() and np.allclose(block[3:9], oracle.labels[i].rotation, atol=1e-6)
+                assert block[9] in (0.0, 1.0)
             else:
                 assert np.isnan(block).all()
 

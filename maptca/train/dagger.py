@@ -20,7 +20,12 @@ down over it, close the hand gradually and settle. A cloned grasp that ends 2-3 
 (the object rises in the hand), but the lift then shakes the object loose, and the second arm's move and release
 fail with it: on lh4's test scenes 20000-20011, the oracle driving the second arm's lift, move and release from
 BC's grasps moved and released the pear in 6 and 6 of 12 (on seed 20004 it slipped out of the hand during the
-lift); driving its grasp too, in 11 and 10 of 12, and the tray push in 6 (1 without).
+lift); driving its grasp too, in 11 and 10 of 12, and the tray push in 6 (1 without). As corrections
+(`DAggerConfig.label_grasps`, off by default) they helped where BC's grasps were loose and hurt where they were
+not: one round per cap (1.5, none), the kept policy on the test scenes, against the same without grasp labels:
+lh1 0.85 (0.77), lh4 0.751 (0.653; the pear's move 0.80 from 0.44), lh2 0.716 (0.818), lh3 0.564 (0.738; both
+chains validated below BC, 0.293 and 0.342, so BC was kept). A grasp label was in 70 % (lh1) and 73 % (lh2)
+of the capped corrections.
 
 The corrections label only the acting arm's dimensions; the rest of the action is NaN, and BC's loss skips it
 (`maptca.train.bc.bc_loss`). Holds and pulls have no oracle: their frames are not labelled, which is why the
@@ -63,7 +68,7 @@ from maptca.train.demos import DemoEpisode, Samples
 
 log = logging.getLogger(__name__)
 
-ORACLE_PAS = ("grasp", "lift", "move", "tilt", "release", "push")
+ORACLE_PAS = ("lift", "move", "tilt", "release", "push")   # grasps too with `DAggerConfig.label_grasps`
 TRAJECTORY_PAS = ("grasp", "push")   # labelled with the demos' mean trajectory, the others with one pose
 HOLD_CLOSURE = 1.0        # a lift, a move or a tilt carries the object: the hand stays closed
 OPEN_MARGIN = 0.005       # m: a release opens once the object is this close above the height the demos opened at
@@ -82,6 +87,7 @@ class DAggerConfig:
     # the stall caps, one chain of rounds each: an arm is labelled until it has been on its step this many times
     # the demos' longest run of it (None: always)
     stall_factors: tuple[float | None, ...] = (1.5,)
+    label_grasps: bool = False   # the oracle labels grasps too (`KeyposeOracle.fit`)
     val_episodes: int = 25    # validation scenes each round's policy runs to pick the best (0: keep the last)
     val_seed0: int = 30_000   # their seeds: val_seed0, ... (apart from the rounds' and the evaluation's)
 
@@ -115,7 +121,9 @@ class DAggerConfig:
         """The fields one chain's corrections and trainings depend on (its run keys' part): the training fields
         with its cap as `stall_factor`, less `rounds`: round r depends on rounds 1..r only, so adding a round
         trains only the new one."""
-        fields = {k: v for k, v in self.training_fields().items() if k not in ("rounds", "stall_factors")}
+        # (what the oracle labels, `label_grasps` among it, is in the round keys through `KeyposeOracle.identity`)
+        fields = {k: v for k, v in self.training_fields().items()
+                  if k not in ("rounds", "stall_factors", "label_grasps")}
         return {**fields, "stall_factor": cap}
 
 
@@ -158,7 +166,8 @@ class KeyposeOracle:
         self.n_bodies = n_bodies
 
     @classmethod
-    def fit(cls, episodes: Sequence[DemoEpisode], steps: Sequence, bodies: Sequence[str]) -> "KeyposeOracle":
+    def fit(cls, episodes: Sequence[DemoEpisode], steps: Sequence, bodies: Sequence[str],
+            label_grasps: bool = False) -> "KeyposeOracle":
         """From demo episodes whose actions are the relabelled goals (`maptca.train.demos.relabel_goals`): the
         label of a step's first frame is where the arm comes to rest, as an offset from the lifted object where
         the lift began, or from the move's, tilt's or release's target body (absolute when the target is not
@@ -169,12 +178,14 @@ class KeyposeOracle:
         Args:
             steps: the plan steps (`maptca.sim.plans.PAStep`: arm, pa, body, target).
             bodies: the VA's body names, in order.
+            label_grasps: label the grasps too (see the module's docstring: it helps on some tasks only).
         """
         rows = arm_rows([s.arm for s in steps])
         index = {b: i for i, b in enumerate(bodies)}
         labels = {}
+        labelled = (*ORACLE_PAS, "grasp") if label_grasps else ORACLE_PAS
         for i, s in enumerate(steps):
-            if s.pa not in ORACLE_PAS:
+            if s.pa not in labelled:
                 continue
             k = ARMS.index(s.arm)
             if s.pa == "push":   # driven to where the reward's region is, fixed in the scene

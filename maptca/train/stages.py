@@ -126,8 +126,8 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
               **({f"dagger.{k}": v for k, v in asdict(dagger).items()} if dagger.rounds else {}),
               "val_fraction": val_fraction, "train_episodes": len(train_eps), "val_episodes": len(val_eps),
               "train_samples": len(train), "horizon": data.horizon}
-    oracle = (KeyposeOracle.fit(train_eps, to_pa_steps(data.reply), body_names(data.lh_demo_root))
-              if dagger.rounds else None)
+    oracle = (KeyposeOracle.fit(train_eps, to_pa_steps(data.reply), body_names(data.lh_demo_root),
+                                dagger.label_grasps) if dagger.rounds else None)
     # changed DAgger fields or a changed oracle retrain the DAgger rounds (`train_with_corrections`): a new MLflow run
     mlflow_key = f"{key}/{json.dumps(dagger.training_fields())}/{oracle.identity}" if oracle else key
     with tracker.run(f"{run_name}/{data.partition}", tags, params, _mlflow_run_id(work_dir, mlflow_key)) as run:
