@@ -545,6 +545,7 @@ def test_keypose_oracle_labels_a_grasp_with_the_demos_mean_trajectory_relative_t
     nb, bodies = oracle.n_bodies, body_names(lh1.data.lh_demo_root)
     grasps = [i for i, s in enumerate(steps) if s.pa == "grasp"]
     assert grasps and all(f"{i}:grasp~trajectory" in oracle.identity for i in grasps)
+    assert oracle.labels_grasps and not plain.labels_grasps   # (a grasp chain's files are named apart)
     assert not any(i in plain.labels for i in grasps) and "grasp" not in plain.identity   # opt-in
     for i in grasps:
         lab, arm, body = oracle.labels[i], steps[i].arm, bodies.index(steps[i].body)

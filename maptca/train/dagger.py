@@ -233,6 +233,10 @@ class KeyposeOracle:
         return ",".join(f"{i}:{lab.pa}{'~trajectory' if lab.trajectory is not None else ''}"
                         for i, lab in sorted(self.labels.items()))
 
+    @property
+    def labels_grasps(self) -> bool:
+        return any(lab.pa == "grasp" for lab in self.labels.values())
+
     def label(self, va: np.ndarray, progress: np.ndarray, anchors: dict[int, np.ndarray],
               stall_factor: float | None = None) -> np.ndarray | None:
         """The action label (A,) of one frame (va (F,), the latest VA frame; progress (S, 3)), NaN where the oracle
@@ -389,7 +393,9 @@ def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: 
     bc_policy = train(demos, "training_state_round0.pt", f"{key}/round0", Candidate(0))
     policies, candidates = [bc_policy], [Candidate(0)]
     for cap in dagger.stall_factors:
-        tag, driver, corrections = stall_tag(cap), bc_policy, []
+        # the files of a grasp-labelled chain are its own: switching the option back reuses the other's
+        tag = stall_tag(cap) + ("-grasps" if oracle.labels_grasps else "")
+        driver, corrections = bc_policy, []
         for r in range(1, dagger.rounds + 1):
             # a round's corrections, and so its training, depend on what the oracle labels; BC's does not
             round_key = f"{chain_keys[cap]}/round{r}/{oracle.identity}"
