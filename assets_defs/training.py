@@ -86,13 +86,15 @@ class BCCheckpointConfig(_TrainingConfig):
     dagger_envs: int = Field(default=24, ge=1, description="parallel envs of the DAgger rollouts")
     dagger_stride: int = Field(default=2, ge=1, description="every n-th labelled frame is kept")
     dagger_demo_repeat: int = Field(default=2, ge=1, description="times each demo sample counts in the retraining "
-                                    "set (the oracle labels no grasp: the demos keep their share)")
+                                    "set (holds and pulls are never labelled: the demos keep their share)")
     dagger_stall_factors: list[Optional[float]] = Field(
         default=[1.5], description="stall caps, one chain of DAgger rounds each: an arm is labelled until it has been "
         "on its step this many times the demos' longest run of it (a stalled step floods the corrections with "
         "near-copies; null: no cap). The validation picks among BC and every chain's rounds")
-    dagger_label_grasps: bool = Field(default=False, description="the DAgger oracle labels grasps too, with the "
-        "demos' mean grasp trajectory relative to the object (on 2026-12-18 it helped lh1 and hurt lh2 and lh3)")
+    dagger_label_grasps: list[bool] = Field(
+        default=[False], description="the DAgger oracles, one chain per stall cap each: false labels no grasp, true "
+        "the grasps too, with the demos' mean grasp trajectory relative to the object (it helped lh1 and lh4 and "
+        "hurt lh2 and lh3: [false, true] lets the validation choose)")
     dagger_val_episodes: int = Field(default=25, ge=0, description="validation scenes (seeds from 30000) that BC's "
                                      "and every chain's rounds' policies run; the best is the checkpoint (0: the "
                                      "last chain's last round)")
@@ -161,8 +163,8 @@ def dagger_settings(config: BCCheckpointConfig):
 
 
 def dagger_trainings(config: BCCheckpointConfig) -> int:
-    """The trainings of a BC stage: BC's, then one per DAgger round of each stall cap's chain."""
-    return 1 + config.dagger_rounds * len(config.dagger_stall_factors)
+    """The trainings of a BC stage: BC's, then one per DAgger round of each chain (a stall cap and an oracle)."""
+    return 1 + config.dagger_rounds * len(config.dagger_stall_factors) * len(config.dagger_label_grasps)
 
 
 def ppo_settings(config: DAPPOCheckpointConfig):

@@ -534,6 +534,9 @@ def test_keypose_oracle_leaves_an_arm_stalled_on_its_step_unlabelled(lh1):
                        ((1.5, 1.5), r"stall_factors.*twice")):
         with pytest.raises(ValueError, match=match):
             DAggerConfig(stall_factors=bad)
+    for bad in ((), (True, True), (0,), ("yes",)):
+        with pytest.raises(ValueError, match=r"label_grasps.*got"):
+            DAggerConfig(label_grasps=bad)
 
 
 def test_keypose_oracle_labels_a_grasp_with_the_demos_mean_trajectory_relative_to_the_object(lh1):
@@ -642,7 +645,7 @@ def dagger_runs(lh1, tmp_path_factory):
     dagger = DAggerConfig(rounds=1, episodes=2, num_envs=2, stride=2, stall_factors=(1.5, None))
     build = lambda: build_policy(lh1.episodes, lh1.data.reply, embed_plan(lh1.data.reply, lh1.data.objects,
                                                                           lh1.embedder), SIZES, seed=0)
-    args = (build, train, val, bc, dagger, lh1.spec, oracle)
+    args = (build, train, val, bc, dagger, lh1.spec, {False: oracle})
     fulls, candidates, ref = train_with_corrections(*args, tmp / "full", "key", _chain_keys(dagger), num_workers=1)
     full = fulls[1]   # the capped chain's round
     # the interrupted run's first training is the same BC: its finished state is copied in (the rollouts and the
@@ -752,6 +755,36 @@ def test_a_second_dagger_round_reuses_the_first_and_is_driven_by_its_policy(dagg
     np.testing.assert_array_equal(by_hand.action.numpy(), second["action"].numpy())
     assert result.history[-1]["train_samples"] == 2 * len(dagger_runs.train) + candidates[2].corrections
     assert result.history[-1]["dagger_round"] == 2
+
+
+def test_a_grasp_labelled_chain_beside_the_plain_one_reuses_it_and_labels_grasps(dagger_runs, lh1):
+    from dataclasses import replace
+
+    from maptca.train.dagger import collect_corrections, train_with_corrections
+
+    tmp, first = dagger_runs.tmp, dagger_runs.candidates[1]
+    _, grasping = _oracle(lh1, label_grasps=True)
+    dagger = replace(dagger_runs.dagger, stall_factors=(1.5,), label_grasps=(False, True))
+    assert dagger.chains == [(1.5, False), (1.5, True)]
+    args = (*dagger_runs.args[:4], dagger, lh1.spec)
+    with pytest.raises(ValueError, match=r"oracles\[True\] labels grasps: False"):
+        train_with_corrections(*args, {False: dagger_runs.oracle, True: dagger_runs.oracle}, tmp / "full", "key",
+                               _chain_keys(dagger), num_workers=1)
+    policies, candidates, result = train_with_corrections(*args, {False: dagger_runs.oracle, True: grasping},
+                                                          tmp / "full", "key", _chain_keys(dagger), num_workers=1)
+    assert [c.name for c in candidates] == ["bc", "round1/stall1.5", "round1/stall1.5-grasps"]
+    assert candidates[1] == first and candidates[2].label_grasps
+    assert result.resumed_from_epoch == 60 and len(result.history) == 90   # BC's and the plain chain's were finished
+    assert [r["dagger_grasps"] for r in result.history] == [False] * 60 + [True] * 30
+    for got, want in zip(policies[:2], dagger_runs.fulls[:2]):
+        _assert_same_state(got.state_dict(), want.state_dict())
+    # the grasp chain's round: BC's policy drives the same scenes, the grasp-labelling oracle labels them
+    kept = load_file(tmp / "full" / "corrections_round1_stall1.5-grasps.pt")
+    by_hand = collect_corrections(dagger_runs.fulls[0], lh1.spec, grasping, dagger.seeds(1), dagger.num_envs,
+                                  dagger.stride, 1.5, num_workers=1, progress=False)
+    np.testing.assert_array_equal(by_hand.action.numpy(), kept["action"].numpy())
+    assert len(kept["action"]) == candidates[2].corrections > first.corrections   # the grasps' frames on top
+    assert kept["run_key"].endswith(grasping.identity) and grasping.identity != dagger_runs.oracle.identity
 
 
 def test_dagger_keeps_the_round_whose_policy_does_best_on_the_validation_scenes(dagger_runs, lh1, tmp_path):

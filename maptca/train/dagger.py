@@ -20,12 +20,14 @@ down over it, close the hand gradually and settle. A cloned grasp that ends 2-3 
 (the object rises in the hand), but the lift then shakes the object loose, and the second arm's move and release
 fail with it: on lh4's test scenes 20000-20011, the oracle driving the second arm's lift, move and release from
 BC's grasps moved and released the pear in 6 and 6 of 12 (on seed 20004 it slipped out of the hand during the
-lift); driving its grasp too, in 11 and 10 of 12, and the tray push in 6 (1 without). As corrections
-(`DAggerConfig.label_grasps`, off by default) they helped where BC's grasps were loose and hurt where they were
-not: one round per cap (1.5, none), the kept policy on the test scenes, against the same without grasp labels:
-lh1 0.85 (0.77), lh4 0.751 (0.653; the pear's move 0.80 from 0.44), lh2 0.716 (0.818), lh3 0.564 (0.738; both
-chains validated below BC, 0.293 and 0.342, so BC was kept). A grasp label was in 70 % (lh1) and 73 % (lh2)
-of the capped corrections.
+lift); driving its grasp too, in 11 and 10 of 12, and the tray push in 6 (1 without). As corrections in
+place of the plain oracle's they helped where BC's grasps were loose and hurt where they were not: one round
+per cap (1.5, none), the kept policy on the test scenes, against the same without grasp labels: lh1 0.85
+(0.77), lh4 0.751 (0.653; the pear's move 0.80 from 0.44), lh2 0.716 (0.818), lh3 0.564 (0.738; both chains
+validated below BC, 0.293 and 0.342, so BC was kept). A grasp label was in 70 % (lh1) and 73 % (lh2) of the
+capped corrections. So the grasp-labelling oracle is a chain of its own per cap, beside the plain oracle's
+(`DAggerConfig.label_grasps` (False, True)), and the validation chooses; it ranked the two oracles as the
+test did on all four tasks.
 
 The corrections label only the acting arm's dimensions; the rest of the action is NaN, and BC's loss skips it
 (`maptca.train.bc.bc_loss`). Holds and pulls have no oracle: their frames are not labelled, which is why the
@@ -68,7 +70,7 @@ from maptca.train.demos import DemoEpisode, Samples
 
 log = logging.getLogger(__name__)
 
-ORACLE_PAS = ("lift", "move", "tilt", "release", "push")   # grasps too with `DAggerConfig.label_grasps`
+ORACLE_PAS = ("lift", "move", "tilt", "release", "push")   # grasps too in a chain of `DAggerConfig.label_grasps`
 TRAJECTORY_PAS = ("grasp", "push")   # labelled with the demos' mean trajectory, the others with one pose
 HOLD_CLOSURE = 1.0        # a lift, a move or a tilt carries the object: the hand stays closed
 OPEN_MARGIN = 0.005       # m: a release opens once the object is this close above the height the demos opened at
@@ -87,7 +89,8 @@ class DAggerConfig:
     # the stall caps, one chain of rounds each: an arm is labelled until it has been on its step this many times
     # the demos' longest run of it (None: always)
     stall_factors: tuple[float | None, ...] = (1.5,)
-    label_grasps: bool = False   # the oracle labels grasps too (`KeyposeOracle.fit`)
+    # the oracles, one chain per cap each: False labels no grasp, True the grasps too (`KeyposeOracle.fit`)
+    label_grasps: tuple[bool, ...] = (False,)
     val_episodes: int = 25    # validation scenes each round's policy runs to pick the best (0: keep the last)
     val_seed0: int = 30_000   # their seeds: val_seed0, ... (apart from the rounds' and the evaluation's)
 
@@ -107,6 +110,17 @@ class DAggerConfig:
                 raise ValueError(f"DAggerConfig.stall_factors: a cap must be > 0 or None (no cap); got {cap!r}")
         if len(set(self.stall_factors)) < len(self.stall_factors):
             raise ValueError(f"DAggerConfig.stall_factors has a cap twice: {self.stall_factors!r}")
+        self.label_grasps = tuple(self.label_grasps)
+        if not self.label_grasps or any(not isinstance(g, bool) for g in self.label_grasps) \
+                or len(set(self.label_grasps)) < len(self.label_grasps):
+            raise ValueError("DAggerConfig.label_grasps must be False, True or both, each once; "
+                             f"got {self.label_grasps!r}")
+
+    @property
+    def chains(self) -> list[tuple[float | None, bool]]:
+        """Every chain's (stall cap, grasps labelled), in the validation's tie order: the oracles in
+        `label_grasps`' order, each with the caps in `stall_factors`' order."""
+        return [(cap, grasps) for grasps in self.label_grasps for cap in self.stall_factors]
 
     def seeds(self, round_: int) -> list[int]:
         """The scenes of DAgger round `round_` (1, 2, ...)."""
@@ -346,33 +360,35 @@ class Candidate:
     round: int
     stall_factor: float | None = None
     corrections: int = 0   # the correction samples its training set held
+    label_grasps: bool = False
 
     @property
     def name(self) -> str:
-        return "bc" if self.round == 0 else f"round{self.round}/{stall_tag(self.stall_factor)}"
+        return "bc" if self.round == 0 else f"round{self.round}/{chain_tag(self.stall_factor, self.label_grasps)}"
 
 
-def stall_tag(cap: float | None) -> str:
-    """A chain's name in its files and its candidates' names: the cap exactly (repr), so no two caps share one."""
-    return "stall-none" if cap is None else f"stall{cap!r}"
+def chain_tag(cap: float | None, grasps: bool) -> str:
+    """A chain's name in its files and its candidates' names: the cap exactly (repr), so no two caps share one,
+    and "-grasps" where its oracle labels grasps."""
+    return ("stall-none" if cap is None else f"stall{cap!r}") + ("-grasps" if grasps else "")
 
 
 def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: Samples, bc: BCConfig,
-                           dagger: DAggerConfig, spec: PolicyEnvSpec, oracle: KeyposeOracle, work_dir: Path,
-                           key: str, chain_keys: dict[float | None, str], metrics=None, on_epoch_end=None,
-                           num_workers: int | None = None
+                           dagger: DAggerConfig, spec: PolicyEnvSpec, oracles: dict[bool, KeyposeOracle],
+                           work_dir: Path, key: str, chain_keys: dict[float | None, str], metrics=None,
+                           on_epoch_end=None, num_workers: int | None = None
                            ) -> tuple[list[TCAPolicy], list[Candidate], BCResult]:
-    """BC on the demos, then per stall cap (`dagger.stall_factors`) a chain of `dagger.rounds` rounds of: the
-    chain's last policy (BC's first) drives new scenes, the oracle labels them under the cap, and a fresh policy
-    (`build()`, the same initial weights) is trained on the demos (`demo_repeat` times) plus every round's
-    corrections of the chain so far.
+    """BC on the demos, then per chain (`dagger.chains`: a stall cap and an oracle, `oracles[label_grasps]`)
+    `dagger.rounds` rounds of: the chain's last policy (BC's first) drives new scenes, the oracle labels them
+    under the cap, and a fresh policy (`build()`, the same initial weights) is trained on the demos
+    (`demo_repeat` times) plus every round's corrections of the chain so far.
 
     `key` identifies BC's training, which no DAgger field changes; `chain_keys[cap]` a chain's (its inputs with
     `dagger.chain_fields(cap)`), to which the round and the oracle's identity are added. Every training
     resumes from its own state file in `work_dir`, and each round's corrections are kept there, so an interrupted
     run resumes where it stopped. Returns every policy (BC's first, then each chain's rounds in order), what each
-    is (`Candidate`), and the history (every training's epochs in one list, numbered on; a row's `dagger_round`
-    and `dagger_stall` say which training it belongs to)."""
+    is (`Candidate`), and the history (every training's epochs in one list, numbered on; a row's `dagger_round`,
+    `dagger_stall` and `dagger_grasps` say which training it belongs to)."""
     history: list[dict[str, float]] = []
     resumed = 0   # the global epoch the last resumed training went on from (0: nothing resumed)
 
@@ -386,22 +402,26 @@ def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: 
         if result.resumed_from_epoch:
             resumed = offset + result.resumed_from_epoch
         history.extend({**row, "epoch": offset + row["epoch"], "dagger_round": candidate.round,
-                        "dagger_stall": candidate.stall_factor, "train_samples": len(train_set)}
+                        "dagger_stall": candidate.stall_factor, "dagger_grasps": candidate.label_grasps,
+                        "train_samples": len(train_set)}
                        for row in result.history)
         return policy
 
     bc_policy = train(demos, "training_state_round0.pt", f"{key}/round0", Candidate(0))
     policies, candidates = [bc_policy], [Candidate(0)]
-    for cap in dagger.stall_factors:
-        # the files of a grasp-labelled chain are its own: switching the option back reuses the other's
-        tag = stall_tag(cap) + ("-grasps" if oracle.labels_grasps else "")
+    for cap, grasps in dagger.chains:
+        oracle = oracles[grasps]
+        if oracle.labels_grasps != grasps:
+            raise ValueError(f"train_with_corrections: oracles[{grasps}] labels grasps: {oracle.labels_grasps}")
+        # the files of a grasp-labelled chain are its own: dropping that chain leaves the others' as they were
+        tag = chain_tag(cap, grasps)
         driver, corrections = bc_policy, []
         for r in range(1, dagger.rounds + 1):
             # a round's corrections, and so its training, depend on what the oracle labels; BC's does not
             round_key = f"{chain_keys[cap]}/round{r}/{oracle.identity}"
-            corrections.append(_round_corrections(driver, spec, oracle, dagger, r, cap,
+            corrections.append(_round_corrections(driver, spec, oracle, dagger, r, cap, tag,
                                                   work_dir / f"corrections_round{r}_{tag}.pt", round_key, num_workers))
-            candidate = Candidate(r, cap, sum(len(c) for c in corrections))
+            candidate = Candidate(r, cap, sum(len(c) for c in corrections), grasps)
             driver = train(concat([demos] * dagger.demo_repeat + corrections), f"training_state_round{r}_{tag}.pt",
                            round_key, candidate)
             policies.append(driver)
@@ -412,8 +432,9 @@ def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: 
 def select_round(policies: Sequence[TCAPolicy], spec: PolicyEnvSpec, dagger: DAggerConfig,
                  cache_dir: Path | None = None, num_workers: int | None = None) -> tuple[int, list[float]]:
     """The index of the policy (of `train_with_corrections`'s) with the highest average PA success on the
-    validation scenes, the earliest of a tie (BC, then the chains in `stall_factors`' order: fewer corrections
-    first), and every policy's score; the last policy, and no scores, with `val_episodes` 0."""
+    validation scenes, the earliest of a tie (BC, then the chains in `DAggerConfig.chains`' order: the oracle
+    without grasp labels first, and the capped chains, with fewer corrections), and every policy's score; the
+    last policy, and no scores, with `val_episodes` 0."""
     if not dagger.val_episodes or len(policies) == 1:
         return len(policies) - 1, []
     seeds = list(range(dagger.val_seed0, dagger.val_seed0 + dagger.val_episodes))
@@ -424,7 +445,8 @@ def select_round(policies: Sequence[TCAPolicy], spec: PolicyEnvSpec, dagger: DAg
 
 
 def _round_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeOracle, dagger: DAggerConfig,
-                       round_: int, cap: float | None, path: Path, key: str, num_workers: int | None) -> Samples:
+                       round_: int, cap: float | None, tag: str, path: Path, key: str,
+                       num_workers: int | None) -> Samples:
     """Round `round_`'s corrections under stall cap `cap`: kept in `path` for run `key` (read back on a resumed
     run), else collected on the round's seeds and written there atomically."""
     kept = resume_state(path, key)
@@ -435,6 +457,6 @@ def _round_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeOr
                                     cap, num_workers)
         save_atomic({"run_key": key, "va": found.va, "progress": found.progress, "r_now": found.r_now,
                      "action": found.action}, path)
-    log.info("DAgger round %d (%s): %d corrections from %d scenes", round_, stall_tag(cap), len(found),
+    log.info("DAgger round %d (%s): %d corrections from %d scenes", round_, tag, len(found),
              dagger.episodes)
     return found

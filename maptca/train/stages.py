@@ -126,16 +126,17 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
               **({f"dagger.{k}": v for k, v in asdict(dagger).items()} if dagger.rounds else {}),
               "val_fraction": val_fraction, "train_episodes": len(train_eps), "val_episodes": len(val_eps),
               "train_samples": len(train), "horizon": data.horizon}
-    oracle = (KeyposeOracle.fit(train_eps, to_pa_steps(data.reply), body_names(data.lh_demo_root),
-                                dagger.label_grasps) if dagger.rounds else None)
+    oracles = ({grasps: KeyposeOracle.fit(train_eps, to_pa_steps(data.reply), body_names(data.lh_demo_root), grasps)
+                for grasps in dagger.label_grasps} if dagger.rounds else {})
     # changed DAgger fields or a changed oracle retrain the DAgger rounds (`train_with_corrections`): a new MLflow run
-    mlflow_key = f"{key}/{json.dumps(dagger.training_fields())}/{oracle.identity}" if oracle else key
+    identities = "|".join(o.identity for o in oracles.values())
+    mlflow_key = f"{key}/{json.dumps(dagger.training_fields())}/{identities}" if oracles else key
     with tracker.run(f"{run_name}/{data.partition}", tags, params, _mlflow_run_id(work_dir, mlflow_key)) as run:
         (work_dir / MLFLOW_RUN_FILE).write_text(f"{mlflow_key} {run.run_id}")
         candidates, chosen, val_scores = [Candidate(0)], 0, []
-        if oracle is not None:
+        if oracles:
             policies, candidates, result = train_with_corrections(
-                build, train, val, config, dagger, spec, oracle, work_dir, key, chain_keys, metrics=run,
+                build, train, val, config, dagger, spec, oracles, work_dir, key, chain_keys, metrics=run,
                 on_epoch_end=on_epoch_end)
             chosen, val_scores = select_round(policies, spec, dagger, evaluation.cache_dir)
             policy = policies[chosen]
