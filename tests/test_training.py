@@ -534,9 +534,11 @@ def test_keypose_oracle_leaves_an_arm_stalled_on_its_step_unlabelled(lh1):
                        ((1.5, 1.5), r"stall_factors.*twice")):
         with pytest.raises(ValueError, match=match):
             DAggerConfig(stall_factors=bad)
-    for bad in ((), (True, True), (0,), ("yes",)):
+    for bad in ((), (True, True), (0,), ("yes",), True):
         with pytest.raises(ValueError, match=r"label_grasps.*got"):
             DAggerConfig(label_grasps=bad)
+    with pytest.raises(ValueError, match=r"stall_factors must be a list or tuple; got 1.5"):
+        DAggerConfig(stall_factors=1.5)
 
 
 def test_keypose_oracle_labels_a_grasp_with_the_demos_mean_trajectory_relative_to_the_object(lh1):

@@ -102,6 +102,9 @@ class DAggerConfig:
         for name in ("episodes", "num_envs", "stride", "demo_repeat"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DAggerConfig.{name} must be >= 1; got {getattr(self, name)!r}")
+        for name in ("stall_factors", "label_grasps"):   # (a bare value would be a TypeError deep in tuple())
+            if not isinstance(getattr(self, name), (list, tuple)):
+                raise ValueError(f"DAggerConfig.{name} must be a list or tuple; got {getattr(self, name)!r}")
         self.stall_factors = tuple(self.stall_factors)
         if not self.stall_factors:
             raise ValueError("DAggerConfig.stall_factors must name at least one cap; got ()")
