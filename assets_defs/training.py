@@ -164,7 +164,7 @@ def dagger_settings(config: BCCheckpointConfig):
 
 def dagger_trainings(config: BCCheckpointConfig) -> int:
     """The trainings of a BC stage: BC's, then one per DAgger round of each chain (a stall cap and an oracle)."""
-    return 1 + config.dagger_rounds * len(config.dagger_stall_factors) * len(config.dagger_label_grasps)
+    return 1 + config.dagger_rounds * len(dagger_settings(config).chains)
 
 
 def ppo_settings(config: DAPPOCheckpointConfig):

@@ -422,8 +422,8 @@ def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: 
         for r in range(1, dagger.rounds + 1):
             # a round's corrections, and so its training, depend on what the oracle labels; BC's does not
             round_key = f"{chain_keys[cap]}/round{r}/{oracle.identity}"
-            corrections.append(_round_corrections(driver, spec, oracle, dagger, r, cap, tag,
-                                                  work_dir / f"corrections_round{r}_{tag}.pt", round_key, num_workers))
+            corrections.append(_round_corrections(driver, spec, oracle, dagger, r, cap, tag, work_dir, round_key,
+                                                  num_workers))
             candidate = Candidate(r, cap, sum(len(c) for c in corrections), grasps)
             driver = train(concat([demos] * dagger.demo_repeat + corrections), f"training_state_round{r}_{tag}.pt",
                            round_key, candidate)
@@ -448,10 +448,12 @@ def select_round(policies: Sequence[TCAPolicy], spec: PolicyEnvSpec, dagger: DAg
 
 
 def _round_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeOracle, dagger: DAggerConfig,
-                       round_: int, cap: float | None, tag: str, path: Path, key: str,
+                       round_: int, cap: float | None, tag: str, work_dir: Path, key: str,
                        num_workers: int | None) -> Samples:
-    """Round `round_`'s corrections under stall cap `cap`: kept in `path` for run `key` (read back on a resumed
-    run), else collected on the round's seeds and written there atomically."""
+    """Round `round_`'s corrections under stall cap `cap` for the chain named `tag` (`chain_tag`): kept in
+    `work_dir` for run `key` (read back on a resumed run), else collected on the round's seeds and written there
+    atomically."""
+    path = work_dir / f"corrections_round{round_}_{tag}.pt"
     kept = resume_state(path, key)
     if kept is not None:
         found = Samples(kept["va"], kept["progress"], kept["r_now"], kept["action"])
