@@ -91,10 +91,11 @@ class BCCheckpointConfig(_TrainingConfig):
         default=[1.5], description="stall caps, one chain of DAgger rounds each: an arm is labelled until it has been "
         "on its step this many times the demos' longest run of it (a stalled step floods the corrections with "
         "near-copies; null: no cap). The validation picks among BC and every chain's rounds")
-    dagger_label_grasps: list[bool] = Field(
-        default=[False], description="the DAgger oracles, one chain per stall cap each: false labels no grasp, true "
-        "the grasps too, with the demos' mean grasp trajectory relative to the object (it helped lh1 and lh4 and "
-        "hurt lh2 and lh3: [false, true] lets the validation choose)")
+    dagger_oracles: list[str] = Field(
+        default=["plain"], description="the DAgger oracles, one chain per stall cap each: \"plain\"; \"grasps\" "
+        "labels the grasps too, with the demos' mean grasp trajectory relative to the object (it helped lh1 and lh4 "
+        "and hurt lh2 and lh3); \"place\" labels a move's and a release's position by where the demos put the "
+        "object beside what its target already holds; \"grasps+place\" both. Several let the validation choose")
     dagger_val_episodes: int = Field(default=25, ge=0, description="validation scenes (seeds from 30000) that BC's "
                                      "and every chain's rounds' policies run; the best is the checkpoint (0: the "
                                      "last chain's last round)")
@@ -157,7 +158,7 @@ def dagger_settings(config: BCCheckpointConfig):
 
     return DAggerConfig(rounds=config.dagger_rounds, episodes=config.dagger_episodes, num_envs=config.dagger_envs,
                         stride=config.dagger_stride, demo_repeat=config.dagger_demo_repeat,
-                        stall_factors=config.dagger_stall_factors, label_grasps=config.dagger_label_grasps,
+                        stall_factors=config.dagger_stall_factors, oracles=config.dagger_oracles,
                         val_episodes=config.dagger_val_episodes,
                         val_seed0=VAL_SEED)
 

@@ -54,15 +54,16 @@ def test_dagger_is_map_tcas_at_the_default_preset_and_the_baselines_train_as_pub
 
     ops = run_config("default")["ops"]
     bc = BCCheckpointConfig(**ops["bc_checkpoint"]["config"])
-    # a capped and an uncapped chain per oracle (without and with grasp labels), the validation picking among
-    # them and BC
+    # a capped and an uncapped chain per oracle (plain, with grasp labels, and placing as well), the validation
+    # picking among them and BC
     dagger = dagger_settings(bc)
-    assert bc.dagger_rounds == 1 and dagger.chains == [(1.5, False), (None, False), (1.5, True), (None, True)]
-    assert dagger_trainings(bc) == 5
+    assert bc.dagger_rounds == 1 and dagger.chains == [(cap, oracle) for oracle in ("plain", "grasps", "grasps+place")
+                                                       for cap in (1.5, None)]
+    assert dagger_trainings(bc) == 7
     for name in ("tca_checkpoint", "damat_checkpoint"):
         baseline = BaselineCheckpointConfig(**ops[name]["config"]).bc
         assert baseline.dagger_rounds == 0 and dagger_trainings(baseline) == 1, name
-        assert dagger_settings(baseline).chains == [(1.5, False)], name
+        assert dagger_settings(baseline).chains == [(1.5, "plain")], name
     assert BCCheckpointConfig(**run_config("smoke")["ops"]["bc_checkpoint"]["config"]).dagger_rounds == 0
 
 

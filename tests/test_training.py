@@ -471,13 +471,13 @@ def test_an_episode_cut_by_an_unstable_simulation_is_counted_and_kept_in_the_cac
 
 
 # --- DAgger with the keypose oracle -----------------------------------------------------------------------------
-def _oracle(lh1, label_grasps: bool = False):
+def _oracle(lh1, kind: str = "plain"):
     from maptca.planner.reward import to_pa_steps
     from maptca.train.dagger import KeyposeOracle
     from maptca.train.demos import body_names
 
     steps = to_pa_steps(lh1.data.reply)
-    return steps, KeyposeOracle.fit(lh1.episodes, steps, body_names(lh1.data.lh_demo_root), label_grasps)
+    return steps, KeyposeOracle.fit(lh1.episodes, steps, body_names(lh1.data.lh_demo_root), kind)
 
 
 def test_keypose_oracle_gives_back_the_demos_rest_pose_and_opens_where_the_demos_opened(lh1):
@@ -534,9 +534,9 @@ def test_keypose_oracle_leaves_an_arm_stalled_on_its_step_unlabelled(lh1):
                        ((1.5, 1.5), r"stall_factors.*twice")):
         with pytest.raises(ValueError, match=match):
             DAggerConfig(stall_factors=bad)
-    for bad in ((), (True, True), (0,), ("yes",), True):
-        with pytest.raises(ValueError, match=r"label_grasps.*got"):
-            DAggerConfig(label_grasps=bad)
+    for bad in ((), ("plain", "plain"), (False,), ("yes",), "plain"):
+        with pytest.raises(ValueError, match=r"oracles.*got"):
+            DAggerConfig(oracles=bad)
     with pytest.raises(ValueError, match=r"stall_factors must be a list or tuple; got 1.5"):
         DAggerConfig(stall_factors=1.5)
 
@@ -545,12 +545,11 @@ def test_keypose_oracle_labels_a_grasp_with_the_demos_mean_trajectory_relative_t
     from maptca.policy.features import active_row
     from maptca.train.demos import body_names
 
-    steps, oracle = _oracle(lh1, label_grasps=True)
+    steps, oracle = _oracle(lh1, "grasps")
     _, plain = _oracle(lh1)
     nb, bodies = oracle.n_bodies, body_names(lh1.data.lh_demo_root)
     grasps = [i for i, s in enumerate(steps) if s.pa == "grasp"]
     assert grasps and all(f"{i}:grasp~trajectory" in oracle.identity for i in grasps)
-    assert oracle.labels_grasps and not plain.labels_grasps   # (a grasp chain's files are named apart)
     assert not any(i in plain.labels for i in grasps) and "grasp" not in plain.identity   # opt-in
     for i in grasps:
         lab, arm, body = oracle.labels[i], steps[i].arm, bodies.index(steps[i].body)
@@ -573,6 +572,111 @@ def test_keypose_oracle_labels_a_grasp_with_the_demos_mean_trajectory_relative_t
             assert np.allclose(label, expected, atol=1e-5), (i, tau)
         # the demos open the hand at the start and close it by the end
         assert lab.trajectory[0, 9] < 0.5 < lab.trajectory[-1, 9]
+
+
+def test_a_placement_is_the_least_squares_fit_of_where_an_object_rests_on_where_the_others_lie():
+    from maptca.train.dagger import PLACE_MIN_EXPLAINED, Placement
+
+    rng = np.random.default_rng(0)
+    frames, origins = [], []
+    coef = np.array([[0.01, -0.02], [-0.6, 0.1], [0.2, -0.9]])   # b = origin + [1, a - mean] @ coef
+    a = rng.normal(0, 0.02, (16, 2))
+    for ai in a:
+        origin = rng.normal(0, 0.05, 2)
+        frame = np.zeros(7 * 2 + 3, np.float32)
+        frame[0:2] = origin + ai
+        frame[7:9] = origin + np.r_[1.0, ai - a.mean(0)] @ coef + rng.normal(0, 1e-4, 2)
+        frames.append(frame)
+        origins.append(origin)
+    place = Placement.fit(1, [0], frames, origins)
+    np.testing.assert_allclose(place.coef, coef, atol=3e-3)
+    assert place.explained > 0.99 >= PLACE_MIN_EXPLAINED and (place.residual < 3e-4).all()
+    np.testing.assert_allclose(place.destination(frames[3], origins[3]), frames[3][7:9], atol=1e-3)
+    # where the other object says nothing of where this one rests, the fit explains next to nothing
+    for f in frames:
+        f[7:9] = rng.normal(0, 0.02, 2)
+    assert Placement.fit(1, [0], frames, origins).explained < PLACE_MIN_EXPLAINED
+
+
+def test_a_placing_oracle_sends_the_hand_where_the_object_is_to_rest_plus_its_offset_in_the_hand(lh1):
+    from maptca.policy.features import active_row
+    from maptca.train.dagger import Placement
+    from maptca.train.demos import body_names
+
+    steps, placing = _oracle(lh1, "place")
+    _, plain = _oracle(lh1)
+    bodies = body_names(lh1.data.lh_demo_root)
+    a, b = bodies.index("obj_a"), bodies.index("obj_b")
+    # lh1: the second fruit's move and release go into the bowl that holds the first; the first's go into an empty
+    # one, and keep the hand's label
+    second = [i for i, s in enumerate(steps) if s.body == "obj_b" and s.pa in ("move", "release")]
+    first = [i for i, s in enumerate(steps) if s.body == "obj_a" and s.pa in ("move", "release")]
+    assert len(second) == len(first) == 2
+    ends = [e.va[-1] for e in lh1.episodes]
+    by_hand = Placement.fit(b, [a], ends, [np.zeros(2)] * len(ends))   # the bowl is not in the VA: the world's
+    for i in second:
+        place = placing.labels[i].place
+        assert place.others == (a,) and place.body == b and f"{i}:{steps[i].pa}~place[{a}]" in placing.identity
+        np.testing.assert_allclose(place.coef, by_hand.coef)
+    assert all(placing.labels[i].place is None for i in first) and placing.identity != plain.identity
+    e = lh1.episodes[0]
+    for i in second + first:
+        k, arm = placing.labels[i].arm, steps[i].arm
+        t0 = next(t for t, p in enumerate(e.progress) if active_row(p, placing.rows[arm]) == i)
+        anchors = {j: placing.anchor(j, e.va[t0]) for j in placing.labels}
+        hands = np.array([[0.1, 0.2, 0.9], [0.3, -0.1, 0.95]])
+        got = placing.label(e.va[t0], e.progress[t0], anchors, hands=hands)[10 * k:10 * k + 10]
+        want = plain.label(e.va[t0], e.progress[t0], anchors)[10 * k:10 * k + 10]
+        if i in first:
+            np.testing.assert_array_equal(got, want)
+            continue
+        # the plane's position: where the object is to rest, plus the hand's offset from it now; the rest as
+        # the hand's label
+        body = placing.labels[i].place.body
+        xy = placing.labels[i].place.destination(e.va[t0], np.zeros(2)) + hands[k, :2] - e.va[t0, 7 * body:7 * body + 2]
+        np.testing.assert_allclose(got[:2], xy, atol=1e-6)
+        np.testing.assert_array_equal(got[2:], want[2:])
+        with pytest.raises(ValueError, match=rf"plan step {i} \({steps[i].pa}\) is placed: it needs `hands`"):
+            placing.label(e.va[t0], e.progress[t0], anchors)
+
+
+def test_the_policy_env_reports_each_hands_grasp_site_for_the_oracle(lh1):
+    from maptca.policy.runtime import PolicyEnv
+
+    env = PolicyEnv(lh1.spec)
+    try:
+        obs, _ = env.reset(seed=3)
+        sites = [env.env.h.site_id[f"{arm}_grasp"] for arm in ("left", "right")]
+        np.testing.assert_allclose(obs["hands"], env.env.data.site_xpos[sites], atol=1e-6)
+        assert obs["hands"].shape == (2, 3) and obs["hands"][0, 1] != obs["hands"][1, 1]
+        start = obs["hands"].copy()
+        target = lh1.episodes[0].action[0].copy().reshape(2, 10)   # a demo's first targets, both hands 8 cm higher
+        target[:, :3] = start + (0.0, 0.0, 0.08)
+        for _ in range(20):
+            obs, *_ = env.step(target.reshape(-1))
+        np.testing.assert_allclose(obs["hands"], env.env.data.site_xpos[sites], atol=1e-6)
+        assert (obs["hands"][:, 2] > start[:, 2] + 0.04).all()   # the hands rose, and the observation with them
+    finally:
+        env.close()
+
+
+def test_a_placing_chain_that_places_nothing_is_the_plain_chain(dagger_runs, lh1, monkeypatch):
+    from dataclasses import replace
+
+    import maptca.train.dagger as dagger_module
+    from maptca.train.dagger import train_with_corrections
+
+    monkeypatch.setattr(dagger_module, "PLACE_MIN_EXPLAINED", 1.5)   # no fit explains that much: nothing placed
+    _, unplaced = _oracle(lh1, "place")
+    assert unplaced.identity == dagger_runs.oracle.identity and unplaced.kind == "place"
+    dagger = replace(dagger_runs.dagger, stall_factors=(1.5,), oracles=("plain", "place"))
+    policies, candidates, result = train_with_corrections(*dagger_runs.args[:4], dagger, lh1.spec,
+                                                          [dagger_runs.oracle, unplaced], dagger_runs.tmp / "full",
+                                                          "key", _chain_keys(dagger), num_workers=1)
+    assert [c.name for c in candidates] == ["bc", "round1/stall1.5", "round1/stall1.5-place"]
+    assert candidates[2] == replace(candidates[1], oracle="place") and policies[2] is policies[1]
+    assert len(result.history) == 60   # BC's and the plain chain's trainings, resumed finished; none for "place"
+    assert not (dagger_runs.tmp / "full" / "corrections_round1_stall1.5-place.pt").exists()
 
 
 def test_keypose_oracle_labels_a_push_with_the_demos_mean_trajectory_as_far_into_the_step(lh1):
@@ -647,7 +751,7 @@ def dagger_runs(lh1, tmp_path_factory):
     dagger = DAggerConfig(rounds=1, episodes=2, num_envs=2, stride=2, stall_factors=(1.5, None))
     build = lambda: build_policy(lh1.episodes, lh1.data.reply, embed_plan(lh1.data.reply, lh1.data.objects,
                                                                           lh1.embedder), SIZES, seed=0)
-    args = (build, train, val, bc, dagger, lh1.spec, {False: oracle})
+    args = (build, train, val, bc, dagger, lh1.spec, [oracle])
     fulls, candidates, ref = train_with_corrections(*args, tmp / "full", "key", _chain_keys(dagger), num_workers=1)
     full = fulls[1]   # the capped chain's round
     # the interrupted run's first training is the same BC: its finished state is copied in (the rollouts and the
@@ -765,19 +869,19 @@ def test_a_grasp_labelled_chain_beside_the_plain_one_reuses_it_and_labels_grasps
     from maptca.train.dagger import collect_corrections, train_with_corrections
 
     tmp, first = dagger_runs.tmp, dagger_runs.candidates[1]
-    _, grasping = _oracle(lh1, label_grasps=True)
-    dagger = replace(dagger_runs.dagger, stall_factors=(1.5,), label_grasps=(False, True))
-    assert dagger.chains == [(1.5, False), (1.5, True)]
+    _, grasping = _oracle(lh1, "grasps")
+    dagger = replace(dagger_runs.dagger, stall_factors=(1.5,), oracles=("plain", "grasps"))
+    assert dagger.chains == [(1.5, "plain"), (1.5, "grasps")]
     args = (*dagger_runs.args[:4], dagger, lh1.spec)
-    with pytest.raises(ValueError, match=r"oracles\[True\] labels grasps: False"):
-        train_with_corrections(*args, {False: dagger_runs.oracle, True: dagger_runs.oracle}, tmp / "full", "key",
-                               _chain_keys(dagger), num_workers=1)
-    policies, candidates, result = train_with_corrections(*args, {False: dagger_runs.oracle, True: grasping},
+    with pytest.raises(ValueError, match=r"oracles names \['grasps'\], but `oracles` holds \['plain'\]"):
+        train_with_corrections(*args, [dagger_runs.oracle], tmp / "full", "key", _chain_keys(dagger),
+                               num_workers=1)
+    policies, candidates, result = train_with_corrections(*args, [dagger_runs.oracle, grasping],
                                                           tmp / "full", "key", _chain_keys(dagger), num_workers=1)
     assert [c.name for c in candidates] == ["bc", "round1/stall1.5", "round1/stall1.5-grasps"]
-    assert candidates[1] == first and candidates[2].label_grasps
+    assert candidates[1] == first and candidates[2].oracle == "grasps"
     assert result.resumed_from_epoch == 60 and len(result.history) == 90   # BC's and the plain chain's were finished
-    assert [r["dagger_grasps"] for r in result.history] == [False] * 60 + [True] * 30
+    assert [r["dagger_oracle"] for r in result.history] == ["plain"] * 60 + ["grasps"] * 30
     for got, want in zip(policies[:2], dagger_runs.fulls[:2]):
         _assert_same_state(got.state_dict(), want.state_dict())
     # the grasp chain's round: BC's policy drives the same scenes, the grasp-labelling oracle labels them

@@ -67,7 +67,9 @@ class PolicyEnvSpec:
 
 
 class PolicyEnv(gym.Env):
-    """Observations: ``va`` (F,), ``progress`` (max_plan_steps, 3), ``r_now`` (1,); reward R_LLM; ``info``
+    """Observations: ``va`` (F,), ``progress`` (max_plan_steps, 3), ``r_now`` (1,), and ``hands`` (2, 3), each
+    hand's grasp-site position, which the policy does not read (the DAgger oracle does: where an object sits in
+    the hand, `maptca.train.dagger.Placement`); reward R_LLM; ``info``
     keeps only ``pa_done`` and, on the step where MuJoCo reported an unstable simulation (the episode is cut
     there, `BimanualEnv.step`), ``sim_unstable`` (small, as it crosses process pipes every step)."""
 
@@ -87,7 +89,9 @@ class PolicyEnv(gym.Env):
             "va": gym.spaces.Box(-np.inf, np.inf, (self.va.dim,), np.float32),
             "progress": gym.spaces.Box(-np.inf, np.inf, (spec.max_plan_steps, 3), np.float32),
             "r_now": gym.spaces.Box(-np.inf, np.inf, (1,), np.float32),
+            "hands": gym.spaces.Box(-np.inf, np.inf, (len(ARMS), 3), np.float32),
         })
+        self._grasp_sites = [self.env.h.site_id[f"{arm}_grasp"] for arm in ARMS]
         self.action_space = gym.spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float64)
 
     def _apply_presets(self) -> None:
@@ -105,7 +109,8 @@ class PolicyEnv(gym.Env):
         r_now = self.reward.evaluate(e.data, e.pa_done)[0]
         return {"va": self.va.frame(o["state"], o["environment_state"], e.steps, self.clock.update(progress)),
                 "progress": pad_progress(progress, self.spec_.max_plan_steps),
-                "r_now": np.array([r_now], np.float32)}
+                "r_now": np.array([r_now], np.float32),
+                "hands": e.data.site_xpos[self._grasp_sites].astype(np.float32)}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         o, _ = self.env.reset(seed=seed)

@@ -26,8 +26,17 @@ per cap (1.5, none), the kept policy on the test scenes, against the same withou
 (0.77), lh4 0.751 (0.653; the pear's move 0.80 from 0.44), lh2 0.716 (0.818), lh3 0.564 (0.738; both chains
 validated below BC, 0.293 and 0.342, so BC was kept). A grasp label was in 70 % (lh1) and 73 % (lh2) of the
 capped corrections. So the grasp-labelling oracle is a chain of its own per cap, beside the plain oracle's
-(`DAggerConfig.label_grasps` (False, True)), and the validation chooses; it ranked the two oracles as the
+(`DAggerConfig.oracles` ("plain", "grasps")), and the validation chooses; it ranked the two oracles as the
 test did on all four tasks.
+
+Where a target takes two objects (two fruits for one bowl), the hand's rest pose is the wrong label for the
+second: the demos set it beside the first, and where it lands depends on where the first lies and where it sits
+in the hand. A placing oracle ("place", "grasps+place") labels such a step's position in the plane as where the
+object is to come to rest (`Placement`, fitted on the demos) plus the object's offset in the hand now, which the
+policy env reports as its ``hands`` observation (the policy does not read it: a DAgger expert may see more than
+the learner). Where what the target holds does not explain the resting place (`PLACE_MIN_EXPLAINED`), the step
+keeps the hand's label; a placing oracle that places no step on a task is the same oracle as its kind without
+"place", and its chains are that kind's (not trained twice).
 
 The corrections label only the acting arm's dimensions; the rest of the action is NaN, and BC's loss skips it
 (`maptca.train.bc.bc_loss`). Holds and pulls have no oracle: their frames are not labelled, which is why the
@@ -50,7 +59,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -70,8 +79,17 @@ from maptca.train.demos import DemoEpisode, Samples
 
 log = logging.getLogger(__name__)
 
-ORACLE_PAS = ("lift", "move", "tilt", "release", "push")   # grasps too in a chain of `DAggerConfig.label_grasps`
+ORACLE_PAS = ("lift", "move", "tilt", "release", "push")   # grasps too where the oracle's kind says so
 TRAJECTORY_PAS = ("grasp", "push")   # labelled with the demos' mean trajectory, the others with one pose
+PLACE_PAS = ("move", "release")      # carry an object into its target: placed where the oracle's kind says so
+# the oracles, by name: what each labels on top of the plain one's steps (`KeyposeOracle.fit`)
+ORACLE_KINDS = {"plain": frozenset(), "grasps": frozenset({"grasps"}), "place": frozenset({"place"}),
+                "grasps+place": frozenset({"grasps", "place"})}
+# a step is placed only where the objects already in its target explain at least this share of the variance of
+# where its object comes to rest; elsewhere that place is scatter the hand's rest pose does better without: as an
+# expert on the second move and release from BC's policy (12 scenes), placed against the plain label, lh1 (the
+# first fruit explains 82 %) released 7 against 0, lh4 (34 %) 6 against 7, lh2 (3 %) 5 against 9
+PLACE_MIN_EXPLAINED = 0.5
 HOLD_CLOSURE = 1.0        # a lift, a move or a tilt carries the object: the hand stays closed
 OPEN_MARGIN = 0.005       # m: a release opens once the object is this close above the height the demos opened at
 
@@ -89,8 +107,9 @@ class DAggerConfig:
     # the stall caps, one chain of rounds each: an arm is labelled until it has been on its step this many times
     # the demos' longest run of it (None: always)
     stall_factors: tuple[float | None, ...] = (1.5,)
-    # the oracles, one chain per cap each: False labels no grasp, True the grasps too (`KeyposeOracle.fit`)
-    label_grasps: tuple[bool, ...] = (False,)
+    # the oracles, one chain per cap each (`ORACLE_KINDS`): "plain"; "grasps" labels the grasps too; "place" puts
+    # a carried object where the demos put it beside what its target already holds; "grasps+place" both
+    oracles: tuple[str, ...] = ("plain",)
     val_episodes: int = 25    # validation scenes each round's policy runs to pick the best (0: keep the last)
     val_seed0: int = 30_000   # their seeds: val_seed0, ... (apart from the rounds' and the evaluation's)
 
@@ -102,7 +121,7 @@ class DAggerConfig:
         for name in ("episodes", "num_envs", "stride", "demo_repeat"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DAggerConfig.{name} must be >= 1; got {getattr(self, name)!r}")
-        for name in ("stall_factors", "label_grasps"):   # (a bare value would be a TypeError deep in tuple())
+        for name in ("stall_factors", "oracles"):   # (a bare value would be a TypeError deep in tuple())
             if not isinstance(getattr(self, name), (list, tuple)):
                 raise ValueError(f"DAggerConfig.{name} must be a list or tuple; got {getattr(self, name)!r}")
         self.stall_factors = tuple(self.stall_factors)
@@ -113,17 +132,17 @@ class DAggerConfig:
                 raise ValueError(f"DAggerConfig.stall_factors: a cap must be > 0 or None (no cap); got {cap!r}")
         if len(set(self.stall_factors)) < len(self.stall_factors):
             raise ValueError(f"DAggerConfig.stall_factors has a cap twice: {self.stall_factors!r}")
-        self.label_grasps = tuple(self.label_grasps)
-        if not self.label_grasps or any(not isinstance(g, bool) for g in self.label_grasps) \
-                or len(set(self.label_grasps)) < len(self.label_grasps):
-            raise ValueError("DAggerConfig.label_grasps must be False, True or both, each once; "
-                             f"got {self.label_grasps!r}")
+        self.oracles = tuple(self.oracles)
+        if not self.oracles or any(o not in ORACLE_KINDS for o in self.oracles) \
+                or len(set(self.oracles)) < len(self.oracles):
+            raise ValueError(f"DAggerConfig.oracles must name oracles of {sorted(ORACLE_KINDS)}, each once; "
+                             f"got {self.oracles!r}")
 
     @property
-    def chains(self) -> list[tuple[float | None, bool]]:
-        """Every chain's (stall cap, grasps labelled), in the validation's tie order: the oracles in
-        `label_grasps`' order, each with the caps in `stall_factors`' order."""
-        return [(cap, grasps) for grasps in self.label_grasps for cap in self.stall_factors]
+    def chains(self) -> list[tuple[float | None, str]]:
+        """Every chain's (stall cap, oracle), in the validation's tie order: the oracles in `oracles`' order, each
+        with the caps in `stall_factors`' order."""
+        return [(cap, oracle) for oracle in self.oracles for cap in self.stall_factors]
 
     def seeds(self, round_: int) -> list[int]:
         """The scenes of DAgger round `round_` (1, 2, ...)."""
@@ -138,9 +157,9 @@ class DAggerConfig:
         """The fields one chain's corrections and trainings depend on (its run keys' part): the training fields
         with its cap as `stall_factor`, less `rounds`: round r depends on rounds 1..r only, so adding a round
         trains only the new one."""
-        # (what the oracle labels, `label_grasps` among it, is in the round keys through `KeyposeOracle.identity`)
+        # (what the oracle labels is in the round keys through `KeyposeOracle.identity`)
         fields = {k: v for k, v in self.training_fields().items()
-                  if k not in ("rounds", "stall_factors", "label_grasps")}
+                  if k not in ("rounds", "stall_factors", "oracles")}
         return {**fields, "stall_factor": cap}
 
 
@@ -161,6 +180,50 @@ class StepLabel:
     # a grasp or a push: (L, PER_ARM) the demos' mean action at each frame of the step, its position relative to
     # the reference body where the step began (world with no reference)
     trajectory: np.ndarray | None = None
+    place: "Placement | None" = None   # a move or a release of a placing oracle: where its object goes
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where a move or a release brings its object, in the plane, relative to the target (the world where the VA
+    does not observe it): an affine function of where the objects released earlier into the same target lie,
+    fitted by least squares on the demos at the step's end (a move's last frame, the frame a release opens at).
+
+    Why: with two fruits for one bowl, the demos set the second beside the first (7.4-8.9 cm from it), and
+    where the second lands depends on where the first lies and on where the fruit sits in the hand, not on where
+    the hand goes (its target varies 0.1-0.2 cm across lh1's demos). A hand label held the second fruit over the
+    first, and it rolled out of the bowl on release; this one, as an expert driving lh1's second move and release
+    from BC's policy, released it in 7 of 12 scenes against 0 (README)."""
+
+    body: int                # VA index of the object carried
+    others: tuple[int, ...]  # VA indices of the objects released earlier into the same target (may be none)
+    mean: np.ndarray         # (2 len(others),) their mean xy over the demos, relative to the target
+    coef: np.ndarray         # (1 + 2 len(others), 2): object xy = [1, others xy - mean] @ coef
+    residual: np.ndarray     # (2,) m: the std of the fit's residual over the demos (against `spread`)
+    spread: np.ndarray       # (2,) m: the std of the object's xy over the demos
+
+    @property
+    def explained(self) -> float:
+        """The share of the variance of the object's xy over the demos that the other objects' explain."""
+        return float(1.0 - (self.residual ** 2).sum() / max((self.spread ** 2).sum(), 1e-12))
+
+    def destination(self, va: np.ndarray, origin: np.ndarray) -> np.ndarray:
+        """The object's xy for a VA frame, `origin` the target's xy in it."""
+        x = np.concatenate([[1.0], *(_body_xyz(va, b)[:2] - origin for b in self.others)])
+        x[1:] -= self.mean
+        return origin + x @ self.coef
+
+    @classmethod
+    def fit(cls, body: int, others: Sequence[int], frames: Sequence[np.ndarray], origins: Sequence[np.ndarray]
+            ) -> "Placement":
+        """From the demos' VA frames at the step's end and the target's xy in each."""
+        y = np.array([_body_xyz(f, body)[:2] - o for f, o in zip(frames, origins)])
+        x = np.array([[c for b in others for c in _body_xyz(f, b)[:2] - o] for f, o in zip(frames, origins)]
+                     ).reshape(len(y), 2 * len(others))
+        mean = x.mean(0)
+        design = np.concatenate([np.ones((len(y), 1)), x - mean], 1)
+        coef = np.linalg.lstsq(design, y, rcond=None)[0]
+        return cls(body, tuple(others), mean, coef, (y - design @ coef).std(0), y.std(0))
 
 
 def _body_xyz(va: np.ndarray, body: int) -> np.ndarray:
@@ -177,14 +240,15 @@ class KeyposeOracle:
     """Per plan step of a lift, move, tilt or release, the pose the demos rest at, relative to the step's body;
     per push, the demos' mean trajectory."""
 
-    def __init__(self, labels: dict[int, StepLabel], steps: Sequence, n_bodies: int):
+    def __init__(self, labels: dict[int, StepLabel], steps: Sequence, n_bodies: int, kind: str = "plain"):
         self.labels = labels
+        self.kind = kind
         self.rows = arm_rows([s.arm for s in steps])
         self.n_bodies = n_bodies
 
     @classmethod
     def fit(cls, episodes: Sequence[DemoEpisode], steps: Sequence, bodies: Sequence[str],
-            label_grasps: bool = False) -> "KeyposeOracle":
+            kind: str = "plain") -> "KeyposeOracle":
         """From demo episodes whose actions are the relabelled goals (`maptca.train.demos.relabel_goals`): the
         label of a step's first frame is where the arm comes to rest, as an offset from the lifted object where
         the lift began, or from the move's, tilt's or release's target body (absolute when the target is not
@@ -195,12 +259,17 @@ class KeyposeOracle:
         Args:
             steps: the plan steps (`maptca.sim.plans.PAStep`: arm, pa, body, target).
             bodies: the VA's body names, in order.
-            label_grasps: label the grasps too (see the module's docstring: it helps on some tasks only).
+            kind: of `ORACLE_KINDS`: "grasps" labels the grasps too (see the module's docstring: it helps on some
+                tasks only); "place" labels a move's and a release's position in the plane by where its object
+                goes (`Placement`) instead of where the hand went.
         """
+        if kind not in ORACLE_KINDS:
+            raise ValueError(f"KeyposeOracle.fit: kind must be one of {sorted(ORACLE_KINDS)}; got {kind!r}")
         rows = arm_rows([s.arm for s in steps])
         index = {b: i for i, b in enumerate(bodies)}
         labels = {}
-        labelled = (*ORACLE_PAS, "grasp") if label_grasps else ORACLE_PAS
+        labelled = (*ORACLE_PAS, "grasp") if "grasps" in ORACLE_KINDS[kind] else ORACLE_PAS
+        placing = "place" in ORACLE_KINDS[kind]
         for i, s in enumerate(steps):
             if s.pa not in labelled:
                 continue
@@ -210,6 +279,7 @@ class KeyposeOracle:
             else:                # a grasp and a lift are about the object, the others about their target
                 ref = index.get(s.body) if s.pa in ("grasp", "lift") else index.get(s.target)
             offsets, rotations, opened, runs, longest = [], [], [], [], 0.0
+            ends, end_origins = [], []   # a placed step: the VA frame at its end, the target's xy in it
             for e in episodes:
                 active = np.flatnonzero([active_row(p, rows[s.arm]) == i for p in e.progress])
                 if not len(active):
@@ -227,6 +297,9 @@ class KeyposeOracle:
                     opening = active[e.action[active, k * PER_ARM + PER_ARM - 1] < 0.95]
                     if len(opening):
                         opened.append(_body_xyz(e.va[opening[0]], index[s.body])[2] - origin[2])
+                if placing and s.pa in PLACE_PAS:   # where the object came to rest: the demo's last frame
+                    ends.append(e.va[-1])
+                    end_origins.append(_body_xyz(e.va[-1], ref)[:2] if ref is not None else np.zeros(2))
             if not offsets:
                 raise ValueError(f"KeyposeOracle: plan step {i} ({s.arm} {s.pa} {s.body}) is active in no demo")
             if s.pa == "release" and not opened:
@@ -238,30 +311,38 @@ class KeyposeOracle:
                 labels[i] = StepLabel(k, s.pa, ref, trajectory[-1, :3], trajectory[-1, 3:PER_ARM - 1],
                                       padded[:, :, :3].std(0).max(0), longest, trajectory=trajectory)
                 continue
+            place = None
+            if placing and s.pa in PLACE_PAS:
+                # the objects already released into this target by earlier steps, whichever arm released them
+                others = list(dict.fromkeys(index[p.body] for p in steps[:i] if p.pa == "release"
+                                            and p.target == s.target and p.body != s.body))
+                fitted = Placement.fit(index[s.body], others, ends, end_origins) if others else None
+                place = fitted if fitted is not None and fitted.explained >= PLACE_MIN_EXPLAINED else None
             labels[i] = StepLabel(k, s.pa, ref, np.mean(offsets, 0), np.mean(rotations, 0), np.std(offsets, 0),
                                   longest, index[s.body] if s.pa == "release" else None,
-                                  float(np.mean(opened)) if opened else 0.0)
-        return cls(labels, steps, len(bodies))
+                                  float(np.mean(opened)) if opened else 0.0, place=place)
+        return cls(labels, steps, len(bodies), kind)
 
     @property
     def identity(self) -> str:
         """What the oracle labels, for the run keys of the corrections and the trainings on them: its plan
         steps and how each is labelled (the labels' values follow from the demos, which the keys hold)."""
-        return ",".join(f"{i}:{lab.pa}{'~trajectory' if lab.trajectory is not None else ''}"
-                        for i, lab in sorted(self.labels.items()))
+        def how(lab: StepLabel) -> str:
+            return ("~trajectory" if lab.trajectory is not None else "") + \
+                (f"~place{list(lab.place.others)}" if lab.place is not None else "")
 
-    @property
-    def labels_grasps(self) -> bool:
-        return any(lab.pa == "grasp" for lab in self.labels.values())
+        return ",".join(f"{i}:{lab.pa}{how(lab)}" for i, lab in sorted(self.labels.items()))
 
     def label(self, va: np.ndarray, progress: np.ndarray, anchors: dict[int, np.ndarray],
-              stall_factor: float | None = None) -> np.ndarray | None:
+              stall_factor: float | None = None, hands: np.ndarray | None = None) -> np.ndarray | None:
         """The action label (A,) of one frame (va (F,), the latest VA frame; progress (S, 3)), NaN where the oracle
         has nothing to say; None when no arm is on a step it labels.
 
         `anchors`: per step, the reference body's position when the step began (`anchor`); a lift's object
         moves with the hand, so its label stays where the lift started. An arm that has been on its step longer
-        than `stall_factor` times the demos' longest run of it is not labelled (stalled; None: no cap)."""
+        than `stall_factor` times the demos' longest run of it is not labelled (stalled; None: no cap).
+        `hands` (2, 3): each hand's grasp-site position (the policy env's ``hands``), which a placed step needs:
+        the hand goes where its object is to go plus where the object sits in the hand now."""
         out = np.full(len(ARMS) * PER_ARM, np.nan)
         labelled = False
         for arm, rows in self.rows.items():
@@ -287,6 +368,12 @@ class KeyposeOracle:
             else:
                 origin, closure = anchors[i], HOLD_CLOSURE
             out[k * PER_ARM:k * PER_ARM + 3] = origin + lab.offset
+            if lab.place is not None:
+                if hands is None:
+                    raise ValueError(f"KeyposeOracle.label: plan step {i} ({lab.pa}) is placed: it needs `hands`")
+                target = _body_xyz(va, lab.ref_body)[:2] if lab.ref_body is not None else np.zeros(2)
+                out[k * PER_ARM:k * PER_ARM + 2] = lab.place.destination(va, target) + \
+                    (hands[k, :2] - _body_xyz(va, lab.place.body)[:2])
             out[k * PER_ARM + 3:(k + 1) * PER_ARM - 1] = lab.rotation
             out[(k + 1) * PER_ARM - 1] = closure
             labelled = True
@@ -336,7 +423,7 @@ def collect_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeO
                             current[j][arm] = i
                             if (a := oracle.anchor(i, frame)) is not None:
                                 anchors[j][i] = a
-                    label = oracle.label(frame, prog, anchors[j], stall_factor)
+                    label = oracle.label(frame, prog, anchors[j], stall_factor, obs["hands"][j])
                     if label is not None and t % stride == 0:
                         kept.append((va[j].copy(), prog.copy(), float(obs["r_now"][j, 0]), label))
                 obs, _, term, trunc, _ = venv.step(action)
@@ -363,35 +450,43 @@ class Candidate:
     round: int
     stall_factor: float | None = None
     corrections: int = 0   # the correction samples its training set held
-    label_grasps: bool = False
+    oracle: str = "plain"
 
     @property
     def name(self) -> str:
-        return "bc" if self.round == 0 else f"round{self.round}/{chain_tag(self.stall_factor, self.label_grasps)}"
+        return "bc" if self.round == 0 else f"round{self.round}/{chain_tag(self.stall_factor, self.oracle)}"
 
 
-def chain_tag(cap: float | None, grasps: bool) -> str:
+def chain_tag(cap: float | None, oracle: str) -> str:
     """A chain's name in its files and its candidates' names: the cap exactly (repr), so no two caps share one,
-    and "-grasps" where its oracle labels grasps."""
-    return ("stall-none" if cap is None else f"stall{cap!r}") + ("-grasps" if grasps else "")
+    then the oracle's kind, but for the plain one's (whose chains came first and keep their files)."""
+    return ("stall-none" if cap is None else f"stall{cap!r}") + ("" if oracle == "plain" else f"-{oracle}")
 
 
 def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: Samples, bc: BCConfig,
-                           dagger: DAggerConfig, spec: PolicyEnvSpec, oracles: dict[bool, KeyposeOracle],
+                           dagger: DAggerConfig, spec: PolicyEnvSpec, oracles: Sequence[KeyposeOracle],
                            work_dir: Path, key: str, chain_keys: dict[float | None, str], metrics=None,
                            on_epoch_end=None, num_workers: int | None = None
                            ) -> tuple[list[TCAPolicy], list[Candidate], BCResult]:
-    """BC on the demos, then per chain (`dagger.chains`: a stall cap and an oracle, `oracles[label_grasps]`)
-    `dagger.rounds` rounds of: the chain's last policy (BC's first) drives new scenes, the oracle labels them
-    under the cap, and a fresh policy (`build()`, the same initial weights) is trained on the demos
-    (`demo_repeat` times) plus every round's corrections of the chain so far.
+    """BC on the demos, then per chain (`dagger.chains`: a stall cap and an oracle, the one of `oracles` of that
+    kind) `dagger.rounds` rounds of: the chain's last policy (BC's first) drives new scenes, the oracle labels
+    them under the cap, and a fresh policy (`build()`, the same initial weights) is trained on the demos
+    (`demo_repeat` times) plus every round's corrections of the chain so far. A chain whose oracle has an earlier
+    chain's identity and cap (a placing oracle that places no step here) is that chain: its candidates are that
+    chain's policies, under its own oracle's name, and nothing is trained for it.
 
     `key` identifies BC's training, which no DAgger field changes; `chain_keys[cap]` a chain's (its inputs with
     `dagger.chain_fields(cap)`), to which the round and the oracle's identity are added. Every training
     resumes from its own state file in `work_dir`, and each round's corrections are kept there, so an interrupted
     run resumes where it stopped. Returns every policy (BC's first, then each chain's rounds in order), what each
     is (`Candidate`), and the history (every training's epochs in one list, numbered on; a row's `dagger_round`,
-    `dagger_stall` and `dagger_grasps` say which training it belongs to)."""
+    `dagger_stall` and `dagger_oracle` say which training it belongs to)."""
+    by_kind = {o.kind: o for o in oracles}
+    chain_runs: dict[tuple[float | None, str], list[tuple[TCAPolicy, Candidate]]] = {}   # (cap, oracle identity)
+    missing = [kind for kind in dagger.oracles if kind not in by_kind]
+    if missing:
+        raise ValueError(f"train_with_corrections: DAggerConfig.oracles names {missing}, but `oracles` holds "
+                         f"{sorted(by_kind)}")
     history: list[dict[str, float]] = []
     resumed = 0   # the global epoch the last resumed training went on from (0: nothing resumed)
 
@@ -405,38 +500,46 @@ def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: 
         if result.resumed_from_epoch:
             resumed = offset + result.resumed_from_epoch
         history.extend({**row, "epoch": offset + row["epoch"], "dagger_round": candidate.round,
-                        "dagger_stall": candidate.stall_factor, "dagger_grasps": candidate.label_grasps,
+                        "dagger_stall": candidate.stall_factor, "dagger_oracle": candidate.oracle,
                         "train_samples": len(train_set)}
                        for row in result.history)
         return policy
 
     bc_policy = train(demos, "training_state_round0.pt", f"{key}/round0", Candidate(0))
     policies, candidates = [bc_policy], [Candidate(0)]
-    for cap, grasps in dagger.chains:
-        oracle = oracles[grasps]
-        if oracle.labels_grasps != grasps:
-            raise ValueError(f"train_with_corrections: oracles[{grasps}] labels grasps: {oracle.labels_grasps}")
-        # the files of a grasp-labelled chain are its own: dropping that chain leaves the others' as they were
-        tag = chain_tag(cap, grasps)
+    for cap, kind in dagger.chains:
+        oracle = by_kind[kind]
+        same = chain_runs.get((cap, oracle.identity))
+        if same is not None:   # this oracle labels what an earlier chain's did on this task: its rounds are theirs
+            log.info("DAgger: the %s oracle labels as the %s one here; chain %s is chain %s", kind,
+                     same[0][1].oracle, chain_tag(cap, kind), chain_tag(cap, same[0][1].oracle))
+            for policy, candidate in same:
+                policies.append(policy)
+                candidates.append(replace(candidate, oracle=kind))
+            continue
+        chain_runs[cap, oracle.identity] = runs = []
+        # every oracle's chains have files of their own: dropping one leaves the others' as they were
+        tag = chain_tag(cap, kind)
         driver, corrections = bc_policy, []
         for r in range(1, dagger.rounds + 1):
             # a round's corrections, and so its training, depend on what the oracle labels; BC's does not
             round_key = f"{chain_keys[cap]}/round{r}/{oracle.identity}"
             corrections.append(_round_corrections(driver, spec, oracle, dagger, r, cap, tag, work_dir, round_key,
                                                   num_workers))
-            candidate = Candidate(r, cap, sum(len(c) for c in corrections), grasps)
+            candidate = Candidate(r, cap, sum(len(c) for c in corrections), kind)
             driver = train(concat([demos] * dagger.demo_repeat + corrections), f"training_state_round{r}_{tag}.pt",
                            round_key, candidate)
             policies.append(driver)
             candidates.append(candidate)
+            runs.append((driver, candidate))
     return policies, candidates, BCResult(history, resumed)
 
 
 def select_round(policies: Sequence[TCAPolicy], spec: PolicyEnvSpec, dagger: DAggerConfig,
                  cache_dir: Path | None = None, num_workers: int | None = None) -> tuple[int, list[float]]:
     """The index of the policy (of `train_with_corrections`'s) with the highest average PA success on the
-    validation scenes, the earliest of a tie (BC, then the chains in `DAggerConfig.chains`' order: the oracle
-    without grasp labels first, and the capped chains, with fewer corrections), and every policy's score; the
+    validation scenes, the earliest of a tie (BC, then the chains in `DAggerConfig.chains`' order: the oracles
+    in `DAggerConfig.oracles`' order, the capped chains, with fewer corrections, first), and every policy's score; the
     last policy, and no scores, with `val_episodes` 0."""
     if not dagger.val_episodes or len(policies) == 1:
         return len(policies) - 1, []

@@ -126,10 +126,10 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
               **({f"dagger.{k}": v for k, v in asdict(dagger).items()} if dagger.rounds else {}),
               "val_fraction": val_fraction, "train_episodes": len(train_eps), "val_episodes": len(val_eps),
               "train_samples": len(train), "horizon": data.horizon}
-    oracles = ({grasps: KeyposeOracle.fit(train_eps, to_pa_steps(data.reply), body_names(data.lh_demo_root), grasps)
-                for grasps in dagger.label_grasps} if dagger.rounds else {})
+    oracles = ([KeyposeOracle.fit(train_eps, to_pa_steps(data.reply), body_names(data.lh_demo_root), kind)
+                for kind in dagger.oracles] if dagger.rounds else [])
     # changed DAgger fields or a changed oracle retrain the DAgger rounds (`train_with_corrections`): a new MLflow run
-    identities = "|".join(o.identity for o in oracles.values())
+    identities = "|".join(o.identity for o in oracles)
     mlflow_key = f"{key}/{json.dumps(dagger.training_fields())}/{identities}" if oracles else key
     with tracker.run(f"{run_name}/{data.partition}", tags, params, _mlflow_run_id(work_dir, mlflow_key)) as run:
         (work_dir / MLFLOW_RUN_FILE).write_text(f"{mlflow_key} {run.run_id}")
