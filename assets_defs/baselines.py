@@ -88,7 +88,7 @@ def _train_baseline(context: AssetExecutionContext, config: BaselineCheckpointCo
                               storage.path("work", asset_name, task, "dappo"), tracker,
                               training_tags(context, method, BASELINE_CODE_VERSION),
                               checkpoint_eval(config.dappo, storage), run_name=asset_name,
-                              validation=dappo_validation(config.dappo, storage),
+                              validation=dappo_validation(config.dappo, storage), val_margin=config.dappo.val_margin,
                               on_iteration_end=lambda i: context.log.info(
                                   f"{method} DA-PPO iteration {i}/{config.dappo.iterations}"))
     context.log.info(f"{method} {task}: BC PA success {bc_summary['eval']['average_pa_success']:.2f}, "

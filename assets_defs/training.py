@@ -121,6 +121,9 @@ class DAPPOCheckpointConfig(_TrainingConfig):
     val_episodes: int = Field(default=0, ge=0, description="validation scenes (seeds from val_seed) that BC's and "
                               "the fine-tuned policy run; the better is the checkpoint, BC's on a tie (0: the "
                               "fine-tuned one, unchecked)")
+    val_margin: float = Field(default=1.0, ge=0, description="the fine-tuned policy is the checkpoint only where "
+                              "it validates better than BC's by more than this many standard errors of the "
+                              "per-scene difference (0: by anything; BC's on a tie)")
     val_seed: int = Field(default=VAL_SEED, description="first seed of the validation scenes (DAgger's: BC's "
                           "scores come from the evaluation cache)")
 
@@ -211,6 +214,7 @@ def training_metadata(summary: dict, out: Path) -> dict:
         "pa_success": MetadataValue.md("\n".join(rows)),
         **(_dagger_metadata(summary) if summary.get("dagger_val_pa_success") else {}),
         **({"val_pa_success": MetadataValue.json({k: round(v, 3) for k, v in summary["val_pa_success"].items()}),
+            "val_gain": MetadataValue.json({k: round(v, 4) for k, v in summary["val_gain"].items()}),
             "kept": summary["kept"]} if summary.get("val_pa_success") else {}),
         "training_curves": MetadataValue.md(f"![curves](data:image/png;base64,{base64.b64encode(png).decode()})"),
     }
@@ -265,7 +269,7 @@ def dappo_checkpoint(context: AssetExecutionContext, config: DAPPOCheckpointConf
                               storage.tracker(partition), training_tags(context, "MAP-TCA", DAPPO_CODE_VERSION),
                               checkpoint_eval(config, storage),
                               on_iteration_end=lambda i: context.log.info(f"DA-PPO iteration {i}/{config.iterations}"),
-                              validation=dappo_validation(config, storage))
+                              validation=dappo_validation(config, storage), val_margin=config.val_margin)
     context.log.info(f"DA-PPO {partition}: PA success {summary['eval']['average_pa_success']:.2f}")
     return MaterializeResult(metadata=training_metadata(summary, out))
 

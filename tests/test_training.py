@@ -939,6 +939,20 @@ def test_bc_stage_with_dagger_logs_every_rounds_epochs_and_its_settings(lh1, tmp
         int(np.argmax(summary["dagger_val_pa_success"]))]
 
 
+def test_paired_gain_is_the_mean_per_scene_difference_and_its_standard_error():
+    from maptca.eval.rollout import EvalResult, paired_gain
+
+    keys, seeds = ["left/grasp/a", "left/lift/a"], [1, 2, 3, 4]
+    base = EvalResult(keys, seeds, np.array([[1, 0], [1, 1], [0, 0], [1, 0]], bool), np.zeros(4), np.zeros(4))
+    other = EvalResult(keys, seeds, np.array([[1, 1], [1, 1], [1, 0], [1, 0]], bool), np.zeros(4), np.zeros(4))
+    gain, se = paired_gain(base, other)
+    # per scene: +0.5, 0, +0.5, 0 -> mean 0.25, sample std 0.2887, standard error 0.1443
+    assert gain == pytest.approx(0.25) and se == pytest.approx(np.std([0.5, 0, 0.5, 0], ddof=1) / 2)
+    assert gain == pytest.approx(other.average_pa_success() - base.average_pa_success())
+    with pytest.raises(ValueError, match="same scenes"):
+        paired_gain(base, EvalResult(keys, [5, 6, 7, 8], other.done, np.zeros(4), np.zeros(4)))
+
+
 def test_dappo_stage_keeps_bcs_policy_when_the_fine_tuned_one_validates_no_better(dagger_runs, lh1, tmp_path):
     from mlflow.tracking import MlflowClient
 
@@ -958,16 +972,25 @@ def test_dappo_stage_keeps_bcs_policy_when_the_fine_tuned_one_validates_no_bette
     tuned = copy.deepcopy(bc)
     tuned.load_state_dict(load_file(tmp_path / "work" / STATE_FILE)["policy"])
     assert _changed(bc.state_dict(), tuned.state_dict())   # the fine-tuning ran
-    by_hand = {name: evaluate_policy(p, lh1.spec, [30_000, 30_001], num_envs=2, num_workers=1,
-                                     progress=False).average_pa_success() for name, p in (("bc", bc), ("dappo", tuned))}
+    results = {name: evaluate_policy(p, lh1.spec, [30_000, 30_001], num_envs=2, num_workers=1, progress=False)
+               for name, p in (("bc", bc), ("dappo", tuned))}
+    by_hand = {name: r.average_pa_success() for name, r in results.items()}
     assert summary["val_pa_success"] == pytest.approx(by_hand)
-    assert summary["kept"] == ("bc" if by_hand["bc"] >= by_hand["dappo"] else "dappo")
+    # the fine-tuned policy replaces BC's only by more than one standard error of the per-scene difference
+    diff = results["dappo"].done.mean(1) - results["bc"].done.mean(1)
+    gain, se = diff.mean(), diff.std(ddof=1) / np.sqrt(2)
+    assert summary["val_gain"] == pytest.approx({"gain": gain, "se": se, "margin": 1.0})
+    assert summary["kept"] == ("dappo" if gain > se else "bc")
     saved, meta = load_policy(tmp_path / "out" / POLICY_FILE)
     assert meta["method"] == "dappo"
     assert not _changed(saved.state_dict(), (bc if summary["kept"] == "bc" else tuned).state_dict())
     run = MlflowClient(tracking_uri=tracker.uri).get_run(summary["mlflow_run_id"])
     assert run.data.metrics["val/average_pa_success_bc"] == pytest.approx(by_hand["bc"])
     assert run.data.metrics["val/average_pa_success"] == pytest.approx(by_hand["dappo"])
+    # with no margin, any gain (the training resumed finished: the same fine-tuned policy)
+    anygain = run_dappo_stage(lh1.data, bc_dir, cfg, tmp_path / "out3", tmp_path / "work", tracker, {},
+                              CheckpointEval(1, 20_000, num_envs=1, num_workers=1), validation=validation, val_margin=0)
+    assert anygain["kept"] == ("dappo" if gain > 0 else "bc") and anygain["val_gain"]["margin"] == 0
     without = run_dappo_stage(lh1.data, bc_dir, cfg, tmp_path / "out2", tmp_path / "work", tracker, {},
                               CheckpointEval(1, 20_000, num_envs=1, num_workers=1))
     assert without["kept"] == "dappo" and without["val_pa_success"] == {}

@@ -197,6 +197,18 @@ def trace_episodes(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int],
             env.close()
 
 
+def paired_gain(base: EvalResult, other: EvalResult) -> tuple[float, float]:
+    """`other`'s average PA success minus `base`'s on the same scenes, and the standard error of that difference
+    from the per-scene differences (both policies met the same scenes, so the scenes' own difficulty cancels;
+    0 with one scene)."""
+    if base.seeds != other.seeds or base.plan_keys != other.plan_keys:
+        raise ValueError(f"paired_gain needs two results on the same scenes and plan; got seeds {base.seeds[:3]}... "
+                         f"and {other.seeds[:3]}...")
+    diff = other.done.mean(1) - base.done.mean(1)
+    se = float(diff.std(ddof=1) / np.sqrt(len(diff))) if len(diff) > 1 else 0.0
+    return float(diff.mean()), se
+
+
 def best_on_validation(policies: Sequence[TCAPolicy], spec: PolicyEnvSpec, seeds: Sequence[int], num_envs: int = 8,
                        num_workers: int | None = None, cache_dir: str | Path | None = None) -> tuple[int, list[float]]:
     """The index of the policy with the highest average PA success on the validation `seeds` (the earliest of a

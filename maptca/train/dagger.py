@@ -187,7 +187,10 @@ class StepLabel:
 class Placement:
     """Where a move or a release brings its object, in the plane, relative to the target (the world where the VA
     does not observe it): an affine function of where the objects released earlier into the same target lie,
-    fitted by least squares on the demos at the step's end (a move's last frame, the frame a release opens at).
+    fitted by least squares on the demos' last frames, where every object has come to rest. (Fitted at the step's
+    end instead, a move's last frame or the frame a release opens at, the demos hold the second fruit at one
+    place to 0.1-0.4 cm, over the first, and it rolls into place beside it: as an expert that label released
+    lh1's second fruit in 2 of 12 scenes, against 7 for the resting place.)
 
     Why: with two fruits for one bowl, the demos set the second beside the first (7.4-8.9 cm from it), and
     where the second lands depends on where the first lies and on where the fruit sits in the hand, not on where

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from maptca.eval.rollout import EvalResult, best_on_validation, evaluate_policy
+from maptca.eval.rollout import EvalResult, evaluate_policy, paired_gain
 from maptca.io_utils import atomic_dir
 from maptca.planner.lh_demo_io import LH_META
 from maptca.planner.reward import to_pa_steps
@@ -170,12 +170,16 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
 def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: Path, work_dir: Path,
                     tracker: Tracker, tags: dict[str, str], evaluation: CheckpointEval,
                     on_iteration_end=None, run_name: str = "dappo_checkpoint",
-                    validation: CheckpointEval | None = None) -> dict:
+                    validation: CheckpointEval | None = None, val_margin: float = 1.0) -> dict:
     """DA-PPO from the BC policy in `bc_dir`: writes policy.pt, metrics.json and curves.png to `out_dir`.
 
-    With `validation`, the fine-tuned policy and BC's are run on its scenes and the checkpoint is the better
-    (BC's on a tie): DA-PPO's few iterations move the policy by about one evaluation's spread either way, and a
-    fine-tuning that validates worse is not shipped. The training is kept either way (its curves, its state)."""
+    With `validation`, the fine-tuned policy and BC's are run on its scenes, and the fine-tuned one is the
+    checkpoint only where it validates better than BC's by more than `val_margin` standard errors of the
+    per-scene difference (`paired_gain`; 0: by anything): DA-PPO's few iterations move the policy by about one
+    evaluation's spread either way, and a gain within the validation's noise is as likely a loss on other
+    scenes. lh1 in the graph of 7097ff0: DA-PPO validated 0.915 against 0.905 (a gain of 0.4 standard errors)
+    and scored 0.905 against BC's 0.935 on the test scenes. The training is kept either way (its curves, its
+    state)."""
     policy, meta = load_policy(bc_dir / POLICY_FILE, config.device)
     if meta.get("horizon") != data.horizon:
         raise ValueError(f"the BC policy in {bc_dir} was trained for horizon {meta.get('horizon')}, this run uses "
@@ -193,23 +197,29 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
         (work_dir / MLFLOW_RUN_FILE).write_text(f"{key} {run.run_id}")
         result = train_dappo(policy, spec, demos, config, work_dir / STATE_FILE, key, metrics=run,
                              on_iteration_end=on_iteration_end)
-        kept, val_scores = "dappo", {}
+        kept, val_scores, val_gain = "dappo", {}, {}
         if validation is not None and validation.episodes:
             bc_policy, _ = load_policy(bc_dir / POLICY_FILE, config.device)
-            best, scores = best_on_validation([bc_policy, policy], spec, eval_seeds(validation.episodes,
-                                                                                    validation.seed0),
-                                              validation.num_envs, validation.num_workers, validation.cache_dir)
-            val_scores = dict(zip(("bc", "dappo"), scores))
-            if best == 0:
+            seeds = eval_seeds(validation.episodes, validation.seed0)
+            results = [evaluate_policy(p, spec, seeds, num_envs=validation.num_envs,
+                                       num_workers=validation.num_workers, progress=False,
+                                       cache_dir=validation.cache_dir) for p in (bc_policy, policy)]
+            val_scores = {name: r.average_pa_success() for name, r in zip(("bc", "dappo"), results)}
+            gain, se = paired_gain(*results)
+            val_gain = {"gain": gain, "se": se, "margin": val_margin}
+            if not gain > val_margin * se:   # BC's on a tie too
                 policy, kept = bc_policy, "bc"
-            run({"val/average_pa_success_bc": scores[0], "val/average_pa_success": scores[1]}, result.global_step)
-            log.info("DA-PPO validation (%d scenes): BC %.3f, DA-PPO %.3f; %s kept", validation.episodes,
-                     scores[0], scores[1], kept)
+            run({"val/average_pa_success_bc": val_scores["bc"], "val/average_pa_success": val_scores["dappo"],
+                 "val/gain_se": se}, result.global_step)
+            log.info("DA-PPO validation (%d scenes): BC %.3f, DA-PPO %.3f (gain %.3f, standard error %.3f, "
+                     "margin %.1f); %s kept", validation.episodes, val_scores["bc"], val_scores["dappo"], gain, se,
+                     val_margin, kept)
         ev = evaluation.run(policy, spec)
         final = result.history[-1] if result.history else {}
         summary = {"method": "dappo", "partition": data.partition, "final": final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "global_step": result.global_step,
-                   "val_pa_success": val_scores, "kept": kept, "params": params, "mlflow_run_id": run.run_id,
+                   "val_pa_success": val_scores, "val_gain": val_gain, "kept": kept, "params": params,
+                   "mlflow_run_id": run.run_id,
                    "resumed_from_iteration": result.resumed_from_iteration}
         run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success(),
              "eval/sim_unstable_episodes": ev.unstable_episodes()},
