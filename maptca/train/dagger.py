@@ -426,8 +426,10 @@ def collect_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeO
                             current[j][arm] = i
                             if (a := oracle.anchor(i, frame)) is not None:
                                 anchors[j][i] = a
+                    if t % stride:   # (the anchors above follow every frame; only kept frames need a label)
+                        continue
                     label = oracle.label(frame, prog, anchors[j], stall_factor, obs["hands"][j])
-                    if label is not None and t % stride == 0:
+                    if label is not None:
                         kept.append((va[j].copy(), prog.copy(), float(obs["r_now"][j, 0]), label))
                 obs, _, term, trunc, _ = venv.step(action)
                 ended = term | trunc

@@ -200,10 +200,7 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
         kept, val_scores, val_gain = "dappo", {}, {}
         if validation is not None and validation.episodes:
             bc_policy, _ = load_policy(bc_dir / POLICY_FILE, config.device)
-            seeds = eval_seeds(validation.episodes, validation.seed0)
-            results = [evaluate_policy(p, spec, seeds, num_envs=validation.num_envs,
-                                       num_workers=validation.num_workers, progress=False,
-                                       cache_dir=validation.cache_dir) for p in (bc_policy, policy)]
+            results = [validation.run(p, spec) for p in (bc_policy, policy)]
             val_scores = {name: r.average_pa_success() for name, r in zip(("bc", "dappo"), results)}
             gain, se = paired_gain(*results)
             val_gain = {"gain": gain, "se": se, "margin": val_margin}
