@@ -78,6 +78,9 @@ class BCCheckpointConfig(_TrainingConfig):
     d_model: int = Field(default=64, ge=8)
     n_heads: int = Field(default=4, ge=1)
     lh_layers: int = Field(default=1, ge=1, description="self-attention layers of the LH context encoder")
+    push_hands: bool = Field(default=False, description="the VA frame holds the hand of each arm that pushes while "
+                             "it pushes (a push is a path the objects do not show; elsewhere the hand teaches "
+                             "\"target = here\")")
     dagger_rounds: int = Field(default=0, ge=0, description="rounds of keypose-oracle corrections after BC "
                                "(DAgger: the policy drives new scenes, lifts, moves, tilts and releases are "
                                "labelled with the demos' rest pose for the step, pushes with their mean trajectory; "
@@ -152,7 +155,7 @@ def bc_settings(config: BCCheckpointConfig, **sizes):
     bc = BCConfig(epochs=config.epochs, batch_size=config.batch_size, lr=config.lr, obs_noise=config.obs_noise,
                   ema_decay=config.ema_decay, seed=config.seed, device=config.device, threads=config.threads)
     return bc, {"window": config.window, "d_model": config.d_model, "n_heads": config.n_heads,
-                "lh_layers": config.lh_layers, **sizes}
+                "lh_layers": config.lh_layers, "push_hands": config.push_hands, **sizes}
 
 
 def dagger_settings(config: BCCheckpointConfig):

@@ -67,7 +67,7 @@ def _policy_and_spec(output_root: str):
         policy = build_policy(episodes, reply, embed_plan(reply, objects, Embedder()), SIZES)
         meta, source = {"horizon": horizon}, "untrained (default sizes)"
     spec = PolicyEnvSpec(task, tuple(objects), reply.model_dump_json(), int(meta["horizon"]),
-                         policy.config.max_plan_steps)
+                         policy.config.max_plan_steps, push_hands=policy.config.push_hands)
     return policy, spec, source
 
 

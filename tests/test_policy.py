@@ -118,6 +118,14 @@ def test_config_without_context_needs_no_demo_tokens_and_round_trips():
     assert TCAConfig(**c.to_dict()) == c
 
 
+def test_push_hands_round_trips_and_is_left_out_of_the_dict_at_its_default():
+    """Older checkpoints and run keys have no push_hands: at False the dict is theirs, and it loads as False."""
+    c = TCAConfig(**SIZES)
+    assert "push_hands" not in c.to_dict() and TCAConfig(**c.to_dict()) == c and not c.push_hands
+    on = TCAConfig(**SIZES, push_hands=True)
+    assert on.to_dict()["push_hands"] is True and TCAConfig(**on.to_dict()) == on
+
+
 # --- the loss terms against hand-computed numbers ---------------------------------------------------------------
 def test_encoder_value_loss_is_eq4_by_hand():
     r = torch.tensor([[1.0, 0.0], [0.5, 2.0]])          # (T=2, N=2)

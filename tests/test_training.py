@@ -128,6 +128,65 @@ def test_a_spheres_orientation_is_left_out_of_the_va_frame_offline_and_online(lh
         VAFeatures("lh1", 2, 100, unoriented=(2,))
 
 
+def test_the_va_frame_holds_a_hand_only_while_its_arm_is_on_a_push():
+    """With push rows, the frame ends with each arm's grasp-site position (forward kinematics of its joints) while
+    that arm's push step is active, zeros otherwise; the rest of the frame is the frame without them."""
+    from maptca.policy.features import VAFeatures, push_rows
+    from maptca.sim.ik import ArmIK
+    from maptca.sim.plans import reference_plan
+    from maptca.sim.robot import ARMS, HOME_ARM, arm_slice
+    from maptca.sim.scene import compile_scene
+
+    plan = reference_plan("lh2")
+    rows = push_rows(plan)
+    right = ARMS.index("right")
+    assert rows[right] == [i for i, s in enumerate(plan) if s.pa == "push"] and rows[right] and not rows[1 - right]
+    va, plain = VAFeatures("lh2", 3, 100, push_rows=rows), VAFeatures("lh2", 3, 100)
+    assert va.dim == plain.dim + 6
+    state = np.zeros(88)
+    for arm in ARMS:
+        state[arm_slice(arm)] = HOME_ARM[arm]
+    pose, clock = np.arange(21, dtype=float), np.zeros(2)
+    progress = np.zeros((len(plan), 3))
+    progress[0, 1] = 1.0                     # the first step active: no push
+    f = va.frame(state, pose, 5, clock, progress)
+    np.testing.assert_array_equal(f[:plain.dim], plain.frame(state, pose, 5, clock))
+    np.testing.assert_array_equal(f[plain.dim:], np.zeros(6))
+    progress[rows[right][0], 1] = 1.0        # the right arm pushing
+    f = va.frame(state, pose, 5, clock, progress)
+    hand = ArmIK(compile_scene("lh2"), "right").forward(HOME_ARM["right"])[0]
+    np.testing.assert_allclose(f[plain.dim + 3 * right:plain.dim + 3 * right + 3], hand, atol=1e-6)
+    np.testing.assert_array_equal(f[plain.dim + 3 * (1 - right):plain.dim + 3 * (1 - right) + 3], np.zeros(3))
+    with pytest.raises(ValueError, match="progress is required with push_rows"):
+        va.frame(state, pose, 5, clock)
+    with pytest.raises(ValueError, match="push_rows must hold one list of plan rows per arm"):
+        VAFeatures("lh2", 3, 100, push_rows=[[8]])
+
+
+def test_the_policy_env_shows_the_pushing_hand_once_its_push_is_the_arms_step():
+    """lh2's policy env with push_hands: zeros in the hands' place while the right arm is on its grasp, its grasp
+    site (the oracle's ``hands``) once every step before its drawer push has latched."""
+    from maptca.baselines.handwritten import hand_written_reply
+    from maptca.policy.runtime import PolicyEnv, PolicyEnvSpec
+
+    spec = PolicyEnvSpec("lh2", (), hand_written_reply("lh2").model_dump_json(), 100, 16)
+    plain, env = PolicyEnv(spec), PolicyEnv(dataclasses.replace(spec, push_hands=True))
+    try:
+        obs, _ = env.reset(seed=1)
+        F = plain.observation_space["va"].shape[0]
+        assert obs["va"].shape == (F + 6,) and env.observation_space["va"].shape == (F + 6,)
+        np.testing.assert_array_equal(obs["va"][F:], np.zeros(6))
+        push = next(s.key for s in env.env.plan if s.pa == "push")
+        env.env.pa_done.update({k: True for k in env.env.pa_done if k != push})
+        obs = env._observe(env.env._obs())
+        np.testing.assert_allclose(obs["va"][F + 3:], obs["hands"][1], atol=1e-5)   # the right arm pushes
+        np.testing.assert_array_equal(obs["va"][F:F + 3], np.zeros(3))
+        assert obs["progress"][[s.key for s in env.env.plan].index(push), 1] == 1.0
+    finally:
+        env.close()
+        plain.close()
+
+
 # --- BC ---------------------------------------------------------------------------------------------------------
 def test_build_policy_draws_the_same_initial_weights_from_the_same_seed_and_leaves_the_global_generator(lh1):
     emb = embed_plan(lh1.data.reply, lh1.data.objects, lh1.embedder)
@@ -995,3 +1054,112 @@ def test_dappo_stage_keeps_bcs_policy_when_the_fine_tuned_one_validates_no_bette
                               CheckpointEval(1, 20_000, num_envs=1, num_workers=1))
     assert without["kept"] == "dappo" and without["val_pa_success"] == {}
     assert not _changed(load_policy(tmp_path / "out2" / POLICY_FILE)[0].state_dict(), tuned.state_dict())
+
+
+def test_a_push_stroke_is_fitted_on_the_fists_drive_and_labels_the_push_from_where_the_hand_is():
+    """The stroke is fitted on the frames where the body moves with the fist closed (not where the hand, still
+    opening, bumps it), the approach on the fist's lowest target before it. The label: through the body from behind
+    it at the push height; to the approach from behind it at another height; straight up from in front of it; over
+    to behind it once up."""
+    from maptca.sim.plans import PAStep
+    from maptca.train.dagger import PUSH_LEAD, PUSH_TOL, KeyposeOracle, PushStroke, StepLabel
+
+    def demo(start, bump):
+        """One body (VA: 7 + time + 2 clocks); 6 frames with the hand open (the body bumped by `bump` a frame), 4
+        with the fist over (2 at 0.80, 2 at 0.75) and 12 of stroke, 5 mm a frame, the fist's target 12 cm behind
+        the body and 5 cm up."""
+        x = np.concatenate([start + bump * np.arange(6), np.full(4, start + 6 * bump),
+                            start + 6 * bump + 0.005 * np.arange(1, 13)])
+        va = np.zeros((22, 10))
+        va[:, 0], va[:, 2] = x, 0.7
+        act = np.zeros((22, 10))
+        act[:, 0], act[:, 1], act[:, 2] = x - 0.12, 0.04 + 0.01 * start, 0.75
+        act[:, 3:9] = start + 0.01 * np.arange(22)[:, None]
+        act[:6, 1] = -0.2                      # on its way round, off to the side
+        act[6:8, 0], act[6:8, 2] = x[6:8] - 0.2, 0.80
+        act[8:10, 0] = x[8:10] - 0.2 + 0.001 * start
+        act[10:, 0] += 0.002 * np.arange(12)   # the target draws ahead as the stroke goes on
+        act[6:, 9] = 1.0
+        return va, act
+
+    runs = [demo(0.2, 0.002), demo(0.25, 0.0)]
+    stroke = PushStroke.fit(0, runs)
+    # by hand: the frames whose next moves the body on, with the fist closed (from the last over it)
+    strokes = [a[9:21, :3] - v[9:21, :3] for v, a in runs]
+    np.testing.assert_allclose(stroke.offset, np.concatenate(strokes).mean(0), atol=1e-9)
+    np.testing.assert_allclose(stroke.direction, [1.0, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(stroke.approach, np.mean([a[8, :3] - v[8, :3] for v, a in runs], 0), atol=1e-9)
+    np.testing.assert_allclose(stroke.rotation, np.concatenate([a[9:21, 3:9] for _, a in runs]).mean(0), atol=1e-9)
+    assert stroke.clearance == pytest.approx(0.05) and stroke.closure == 1.0
+    assert PushStroke.fit(0, [(v[:6], a[:6]) for v, a in runs]) is None   # bumped, never driven
+    trajectory = np.tile(np.arange(10.0), (30, 1))
+    oracle = KeyposeOracle({0: StepLabel(1, "push", None, trajectory[-1, :3], trajectory[-1, 3:9], np.zeros(3), 1.0,
+                                         trajectory=trajectory, stroke=stroke)},
+                           [PAStep("right", "push", "drawer", None)], 1)
+    va, progress = runs[0][0][8].copy(), np.array([[0.0, 1.0, 0.0]])
+    body, a, c = va[:3], stroke.approach, stroke.offset
+    hands = np.zeros((2, 3))
+
+    def label(hand):
+        hands[1] = hand
+        out = oracle.label(va, progress, {}, hands=hands)
+        assert np.isnan(out[:10]).all() and out[19] == 1.0
+        np.testing.assert_allclose(out[13:19], stroke.rotation)
+        return out[10:13]
+
+    drive = body + c + [PUSH_LEAD, 0.0, 0.0]
+    np.testing.assert_allclose(label(body + a), drive, atol=1e-9)                       # at the approach
+    np.testing.assert_allclose(label(body + c + [0.01, 0.0, 0.01]), drive, atol=1e-9)   # in the stroke
+    np.testing.assert_allclose(label(body + a + [0.0, 0.0, 0.04]), body + a, atol=1e-9)   # behind, above
+    inside = body + [0.0, 0.0, a[2] - 0.03]                                             # in the drawer, low
+    np.testing.assert_allclose(label(inside), [inside[0], inside[1], body[2] + a[2] + 0.05], atol=1e-9)
+    up = body + [0.0, 0.0, a[2] + 0.05 - 0.5 * PUSH_TOL]
+    np.testing.assert_allclose(label(up), body + a + [0.0, 0.0, 0.05], atol=1e-9)      # over to behind it
+    aside = body + a + [0.0, 2 * PUSH_TOL, 0.0]                                          # behind it but off the line
+    np.testing.assert_allclose(label(aside), [aside[0], aside[1], body[2] + a[2] + 0.05], atol=1e-9)
+    assert "0:push~trajectory~stroke" == oracle.identity
+    with pytest.raises(ValueError, match=r"plan step 0 \(push\) is stroked: it needs `hands`"):
+        oracle.label(va, progress, {})
+
+
+def test_the_demos_push_frames_are_relabelled_with_the_strokes_label_from_the_hand_they_show():
+    """`fit_strokes` fits a free push's stroke on the demos' own frames (a grasped body's push gets none), and
+    `relabel_pushes` gives each of the step's frames the oracle's label from the hand in the frame's last
+    entries; other frames and the other arm keep theirs."""
+    from maptca.policy.features import pushing_hand
+    from maptca.sim.plans import PAStep
+    from maptca.train.dagger import PushStroke, fit_strokes, relabel_pushes
+    from maptca.train.demos import DemoEpisode
+
+    T = 30
+    x = np.concatenate([np.full(14, 0.2), 0.2 + 0.005 * np.arange(1, 17)])   # the drawer, driven from frame 14
+    va = np.zeros((T, 7 + 3 + 6))
+    va[:, 0], va[:, 2] = x, 0.7
+    va[:, -3:] = np.stack([x - 0.13, np.full(T, 0.04), np.full(T, 0.8)], 1)   # the right hand
+    va[:, -3] = np.where(np.arange(T) < 10, x - 0.05, va[:, -3])              # in front of it at first
+    action = np.random.default_rng(0).normal(size=(T, 20))
+    action[:, 10:13] = va[:, -3:] + [0.005, 0.0, -0.05]                      # the fist's targets
+    action[:8, 12] = 0.8
+    action[8:, 19] = 1.0
+    progress = np.zeros((T, 2, 3))
+    progress[:5, 0, 1] = 1.0    # the right arm's grasp first (of another body), then its push
+    progress[5:, 1, 1] = 1.0
+    e = DemoEpisode(va, progress, np.zeros(T), action)
+    steps = [PAStep("right", "grasp", "obj_a", None), PAStep("right", "push", "drawer", None)]
+    strokes = fit_strokes([e], steps, ["drawer"])
+    assert list(strokes) == [1]
+    expected = PushStroke.fit(0, [(va[5:], action[5:, 10:20])])
+    np.testing.assert_allclose(strokes[1].offset, expected.offset)
+    np.testing.assert_allclose(strokes[1].approach, expected.approach)
+    (out,) = relabel_pushes([e], steps, strokes)
+    for t in range(T):
+        if t < 5:
+            np.testing.assert_array_equal(out.action[t], action[t])
+            continue
+        np.testing.assert_allclose(out.action[t, 10:13], strokes[1].label(va[t], pushing_hand(va[t], 1)))
+        np.testing.assert_allclose(out.action[t, 13:19], strokes[1].rotation)
+        assert out.action[t, 19] == strokes[1].closure
+        np.testing.assert_array_equal(out.action[t, :10], action[t, :10])
+    assert not np.array_equal(out.action[5:, 10:13], action[5:, 10:13]) and e.action is action   # a copy
+    held = [PAStep("right", "grasp", "drawer", None), PAStep("right", "push", "drawer", None)]
+    assert fit_strokes([e], held, ["drawer"]) == {}

@@ -54,7 +54,8 @@ def evaluate_method(ckpt: MethodCheckpoint, policy, meta: dict, partition: str, 
     report (`method_report` plus what it was run with), the raw result, and traces of `record` of the episodes
     (failures first)."""
     spec = PolicyEnvSpec(task, tuple(objects), ckpt.reply.model_dump_json(), int(meta["horizon"]),
-                         policy.config.max_plan_steps, trained_objects=tuple(meta.get("objects") or ()))
+                         policy.config.max_plan_steps, trained_objects=tuple(meta.get("objects") or ()),
+                         push_hands=policy.config.push_hands)
     result = evaluate_policy(policy, spec, seeds, num_envs=num_envs, num_workers=num_workers, progress=progress,
                              cache_dir=cache_dir)
     report = {**method_report(result.plan_keys, result.done, partition), "method": ckpt.method,

@@ -24,6 +24,8 @@ class TCAConfig:
         init_log_std: log std of the Gaussian head before BC sets it from the demos' residuals.
         use_context: False drops the primitive context (plan and demo): the policy then sees observations only
             (the DA-MAT baseline's ablation).
+        push_hands: the VA frame holds the hand of each arm that pushes while it pushes
+            (`maptca.policy.features.VAFeatures`); its env and its demos are featurised to match.
     """
 
     va_dim: int
@@ -42,6 +44,7 @@ class TCAConfig:
     dropout: float = 0.0
     init_log_std: float = -1.0
     use_context: bool = True
+    push_hands: bool = False
 
     def __post_init__(self):
         positive = ("va_dim", "action_dim", "plan_token_dim", "progress_dim", "max_plan_steps", "demo_tokens",
@@ -63,4 +66,7 @@ class TCAConfig:
                              f"{self.demo_token_dim!r}")
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        out = asdict(self)
+        if not self.push_hands:   # added later: left out at its default, so that older run keys and files still hold
+            del out["push_hands"]
+        return out

@@ -6,7 +6,8 @@ loss) and from the live env (online, for DA-PPO and evaluation):
   ``robot_state`` also the robot's 44 joint positions and velocities, each hand's grasp-site pose by forward
   kinematics and each body's position relative to each hand. The robot state is off by default: the policy's
   action is an absolute hand target, and a cloned policy that sees where its hand is learns to copy it
-  ("target = here"), so its hands stall (measured in the README).
+  ("target = here"), so its hands stall (measured in the README). With ``push_rows`` the frame ends with each
+  arm's grasp-site position while the arm is on a push, zeros otherwise (`VAFeatures`).
 - LH_plan tokens (S, P): per plan step the Sentence-BERT embedding of its language ("grasp the apple with the
   left hand"), the arm, the PA, as one-hots.
 - plan progress (S, 3): R_LLM(o_t) per step (`RewardLLM.progress`: done, active, shaped term).
@@ -89,8 +90,13 @@ class VAFeatures:
     """VA frame features of one scene (task and its observed bodies)."""
 
     def __init__(self, task: str, n_bodies: int, horizon: int, robot_state: bool = False,
-                 unoriented: Sequence[int] = ()):
-        """`unoriented`: indices of the bodies whose orientation is left out (`unoriented_bodies`)."""
+                 unoriented: Sequence[int] = (), push_rows: Sequence[Sequence[int]] | None = None):
+        """`unoriented`: indices of the bodies whose orientation is left out (`unoriented_bodies`).
+        `push_rows`: per arm (`ARMS` order), the plan rows of its free pushes (`push_rows`); given, the frame ends with
+        each arm's grasp-site position (6,) while one of them is active, zeros otherwise. Why: a push is a path
+        through phases the objects do not show (over the handle, down behind it, through it); without its hand
+        the policy can tell them apart only by the clock, and it pushes half-way and drags the drawer back (README).
+        Only while pushing, as the hand elsewhere teaches "target = here" (`robot_state`)."""
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1 step; got {horizon}")
         if any(not 0 <= b < n_bodies for b in unoriented):
@@ -101,11 +107,15 @@ class VAFeatures:
         self._fixed = quat.reshape(-1)   # env_state entries replaced by the identity quaternion
         self._any_fixed = bool(self._fixed.any())
         self._fixed_value = np.tile(np.concatenate([np.zeros(3), IDENTITY_QUAT]), n_bodies)
-        if robot_state:
+        if push_rows is not None and len(push_rows) != len(ARMS):
+            raise ValueError(f"push_rows must hold one list of plan rows per arm ({len(ARMS)}); got {push_rows!r}")
+        self.push_rows = None if push_rows is None else [frozenset(r) for r in push_rows]
+        if robot_state or push_rows is not None:
             model = compile_scene(task)
             self.fk = {arm: ArmIK(model, arm) for arm in ARMS}
         self.n_bodies, self.horizon = n_bodies, horizon
-        self.dim = 7 * n_bodies + 1 + len(ARMS) + (88 + 2 * 9 + 2 * 3 * n_bodies if robot_state else 0)
+        self.dim = (7 * n_bodies + 1 + len(ARMS) + (88 + 2 * 9 + 2 * 3 * n_bodies if robot_state else 0)
+                    + (3 * len(ARMS) if push_rows is not None else 0))
 
     def physical_mask(self) -> np.ndarray:
         """(F,) 1 for measured physical features (poses, joints), 0 for the time and the phase clocks: BC's input
@@ -114,9 +124,10 @@ class VAFeatures:
         m[7 * self.n_bodies:7 * self.n_bodies + 1 + len(ARMS)] = 0.0
         return m
 
-    def frame(self, state: np.ndarray, env_state: np.ndarray, t: int, clock: np.ndarray) -> np.ndarray:
+    def frame(self, state: np.ndarray, env_state: np.ndarray, t: int, clock: np.ndarray,
+              progress: np.ndarray | None = None) -> np.ndarray:
         """(F,) from state (88,) = qpos, qvel of the robot, env_state (7 n,) = body poses, step t, the phase
-        clock (2,)."""
+        clock (2,) and, with `push_rows`, the plan progress (S, 3) that says which step each arm is on."""
         if self._any_fixed:
             env_state = np.where(self._fixed, self._fixed_value, env_state)
         parts = [env_state, [t / self.horizon], clock]
@@ -128,14 +139,46 @@ class VAFeatures:
                 hands += [p, R[:, 0], R[:, 2]]
                 rel.append((body_pos - p).reshape(-1))
             parts += [state[:44], QVEL_SCALE * state[44:], *hands, *rel]
+        if self.push_rows is not None:
+            if progress is None:
+                raise ValueError("VAFeatures.frame: progress is required with push_rows")
+            for arm, rows in zip(ARMS, self.push_rows):
+                pushing = any(progress[i, 1] > 0.5 for i in rows)
+                parts.append(self.fk[arm].forward(state[arm_slice(arm)])[0] if pushing else np.zeros(3))
         return np.concatenate(parts).astype(np.float32)
 
     def frames(self, states: np.ndarray, env_states: np.ndarray, progress: np.ndarray,
                step_arms: Sequence[str]) -> np.ndarray:
         """(T, F) for one episode's frames (step t = row index; progress (T, S, 3))."""
         clock = PhaseClock(step_arms)
-        return np.stack([self.frame(s, e, t, clock.update(p))
+        return np.stack([self.frame(s, e, t, clock.update(p), p)
                          for t, (s, e, p) in enumerate(zip(states, env_states, progress))])
+
+
+def _step_body(step) -> str:
+    """The body of a plan step of either kind: the env's `PAStep` (``body``) or the planner's `PlanStep`
+    (``object``)."""
+    return step.body if hasattr(step, "body") else step.object
+
+
+def free_push(steps: Sequence, i: int) -> bool:
+    """Whether plan step i pushes a body its arm has not grasped (a drawer, a tray; not a cup slid along in the
+    hand, which goes where the hand goes)."""
+    s = steps[i]
+    return s.pa == "push" and not any(p.arm == s.arm and p.pa == "grasp" and _step_body(p) == _step_body(s)
+                                      for p in steps[:i])
+
+
+def pushing_hand(frame: np.ndarray, arm: int) -> np.ndarray:
+    """Arm `arm`'s (`ARMS` index) hand position in VA frames (..., F) built with `push_rows`: their last
+    3 x len(ARMS) entries, zeros while the arm is not pushing."""
+    start = frame.shape[-1] - 3 * len(ARMS) + 3 * arm
+    return frame[..., start:start + 3]
+
+
+def push_rows(steps: Sequence) -> list[list[int]]:
+    """Per arm (`ARMS` order), the plan rows of its free pushes (`free_push`)."""
+    return [[i for i, s in enumerate(steps) if s.arm == arm and free_push(steps, i)] for arm in ARMS]
 
 
 def step_language(reply: PlannerReply, objects: Sequence[str]) -> list[str]:

@@ -20,7 +20,7 @@ import numpy as np
 from maptca.planner.reward import RewardLLM, to_pa_steps
 from maptca.policy.action import ACTION_DIM, command_from_action
 from maptca.planner.schema import PlannerReply
-from maptca.policy.features import PhaseClock, VAFeatures, pad_progress, unoriented_bodies
+from maptca.policy.features import PhaseClock, VAFeatures, pad_progress, push_rows, unoriented_bodies
 from maptca.sim.env import BimanualEnv, EnvConfig
 from maptca.sim.robot import ARMS
 from maptca.sim.tasks import TASKS
@@ -37,6 +37,7 @@ class PolicyEnvSpec:
         horizon: steps per episode before truncation (also the time scale of the VA frame).
         max_plan_steps: plan progress rows (padded).
         robot_state: the VA frame includes the robot's joints and hand poses (`VAFeatures`).
+        push_hands: the VA frame includes each arm's hand position while it is on a push (`VAFeatures`).
         trained_objects: the objects of the scene the policy was trained on, which decide whose orientation its
             VA frame leaves out (`unoriented_bodies`); () = `objects`. A seen task's policy evaluated on unseen
             objects reads the frame it was trained on: lh1's policy, trained on spheres, sees no orientation
@@ -49,6 +50,7 @@ class PolicyEnvSpec:
     horizon: int
     max_plan_steps: int
     robot_state: bool = False
+    push_hands: bool = False
     trained_objects: tuple[str, ...] = ()
 
     def __post_init__(self):
@@ -83,7 +85,8 @@ class PolicyEnv(gym.Env):
         self._active: dict[str, str | None] = {}
         bodies = self.env.h.task_bodies
         self.va = VAFeatures(spec.task, len(bodies), spec.horizon, spec.robot_state,
-                             unoriented_bodies(bodies, spec.resolved().trained_objects))
+                             unoriented_bodies(bodies, spec.resolved().trained_objects),
+                             push_rows(self.env.plan) if spec.push_hands else None)
         self.clock = PhaseClock([s.arm for s in self.env.plan])
         self.observation_space = gym.spaces.Dict({
             "va": gym.spaces.Box(-np.inf, np.inf, (self.va.dim,), np.float32),
@@ -107,7 +110,8 @@ class PolicyEnv(gym.Env):
         e = self.env
         progress = self.reward.progress(e.data, e.pa_done)
         r_now = self.reward.evaluate(e.data, e.pa_done)[0]
-        return {"va": self.va.frame(o["state"], o["environment_state"], e.steps, self.clock.update(progress)),
+        return {"va": self.va.frame(o["state"], o["environment_state"], e.steps, self.clock.update(progress),
+                                     progress),
                 "progress": pad_progress(progress, self.spec_.max_plan_steps),
                 "r_now": np.array([r_now], np.float32),
                 "hands": e.data.site_xpos[self._grasp_sites].astype(np.float32)}

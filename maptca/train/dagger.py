@@ -13,7 +13,10 @@ through the object to where the reward's region is (the closed drawer, a zone), 
 its label is the demos' mean target at the same phase-clock time into the step, in world coordinates. From the
 states lh2_unseen's BC policy reaches (it skips the withdrawal, pushes the drawer half-way and drags it back
 open: 0 of 25 pushes), that trajectory closed the drawer in 6 of 6 scenes; taken relative to the drawer where
-the step began, in 2 of 6 (the policy had moved it before).
+the step began, in 2 of 6 (the policy had moved it before). But the learner does not follow it: it cannot see
+where its hand is. For a policy that sees the pushing hand (`TCAConfig.push_hands`), a free push (of a drawer or
+a tray, not held) is labelled from where the hand is instead (`PushStroke`), in the corrections and in the demos
+(`relabel_pushes`).
 
 A grasp is a trajectory too, relative to the object where the step began (it has not moved yet): the demos come
 down over it, close the hand gradually and settle. A cloned grasp that ends 2-3 cm off that pose still counts
@@ -68,7 +71,7 @@ from tqdm import tqdm
 
 from maptca.eval.rollout import best_on_validation
 from maptca.policy.action import PER_ARM
-from maptca.policy.features import CLOCK_SCALE, WindowBuffer, active_row, arm_rows
+from maptca.policy.features import CLOCK_SCALE, WindowBuffer, active_row, arm_rows, free_push, pushing_hand
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.robot import ARMS
@@ -90,6 +93,14 @@ ORACLE_KINDS = {"plain": frozenset(), "grasps": frozenset({"grasps"}), "place": 
 # expert on the second move and release from BC's policy (12 scenes), placed against the plain label, lh1 (the
 # first fruit explains 82 %) released 7 against 0, lh4 (34 %) 6 against 7, lh2 (3 %) 5 against 9
 PLACE_MIN_EXPLAINED = 0.5
+# a push of a body the arm does not hold (a drawer, a tray), `PushStroke`: the hand within this of the demos' line
+# behind the body drives it, its target the demos' offset from the body this much farther on
+PUSH_TOL = 0.02           # m
+PUSH_LEAD = 0.03          # m
+# a demo's stroke: the frames where the body moves at least this fast with the hand closed into the fist (the demos
+# drive a drawer 4-6 mm a frame; on lh2 the hand on its way round, still closing, bumped the drawer on in 6 of 16)
+PUSH_SPEED = 0.001        # m per frame
+PUSH_FIST = 0.95          # closure
 HOLD_CLOSURE = 1.0        # a lift, a move or a tilt carries the object: the hand stays closed
 OPEN_MARGIN = 0.005       # m: a release opens once the object is this close above the height the demos opened at
 
@@ -181,6 +192,119 @@ class StepLabel:
     # the reference body where the step began (world with no reference)
     trajectory: np.ndarray | None = None
     place: "Placement | None" = None   # a move or a release of a placing oracle: where its object goes
+    stroke: "PushStroke | None" = None   # a free push, labelled from where the hand is instead (`PushStroke`)
+
+
+@dataclass(frozen=True)
+class PushStroke:
+    """How the demos' hand pushes a body it does not hold (a drawer, a tray), as a function of where the hand is
+    relative to the body (`label`): up and over to behind it, down to the push height, then through it.
+
+    Why: the push's trajectory label, read at the phase clock's time, is a path in the world, and the hand that
+    follows it has to be where the demos' was. The cloned policy is not: after lh2's second release its hand is
+    still in the drawer when the push begins, and the trajectory (then its end, past the demos' stroke) draws it
+    back through the handle, dragging the drawer open (0 of 18 pushes it reached). The demos' own pushes are
+    scripted this way (`maptca.teleop.scripted`): from where the hand is, not from the clock.
+
+    Positions are relative to the body, in its push frame: along `direction`, across it, and up."""
+
+    body: int                # VA index of the pushed body
+    offset: np.ndarray       # (3,) m: the demos' mean target minus the body's position over their strokes
+    direction: np.ndarray    # (3,) unit, horizontal: the demos' mean direction of the body's travel
+    approach: np.ndarray     # (3,) m: where the demos' fist comes down behind the body, relative to it
+    clearance: float         # m: how far above `approach` the demos' fist came over
+    rotation: np.ndarray     # (6,) the demos' mean rotation over their strokes
+    closure: float
+
+    def _frame(self, v: np.ndarray) -> np.ndarray:
+        """(along, across, up) of a relative position."""
+        u = self.direction
+        return np.array([v[0] * u[0] + v[1] * u[1], -v[0] * u[1] + v[1] * u[0], v[2]])
+
+    def label(self, va: np.ndarray, hand: np.ndarray) -> np.ndarray:
+        """The hand's target (3,) in the world, for the VA frame `va` and the hand's position `hand` (3,)."""
+        body = _body_xyz(va, self.body)
+        h, a, c = self._frame(hand - body), self._frame(self.approach), self._frame(self.offset)
+        behind = h[0] <= c[0] + PUSH_TOL and abs(h[1] - a[1]) <= PUSH_TOL
+        if behind and abs(h[2] - a[2]) <= PUSH_TOL:       # at the push height behind the body: through it
+            return body + self.offset + PUSH_LEAD * self.direction
+        if behind:                                          # behind it, above or below: to where the fist comes down
+            return body + self.approach
+        over = a[2] + self.clearance
+        if h[2] < over - PUSH_TOL:                          # in front of it or beside it, low: straight up first
+            return np.array([hand[0], hand[1], body[2] + over])
+        return body + self.approach + np.array([0.0, 0.0, self.clearance])   # up: over to behind it
+
+    @classmethod
+    def fit(cls, body: int, runs: Sequence[tuple[np.ndarray, np.ndarray]]) -> "PushStroke | None":
+        """From each demo's (VA frames, actions of the arm) over the push step. Its stroke is the frames where the
+        body moves at least `PUSH_SPEED` in the plane with the fist closed (closure at least `PUSH_FIST`); its
+        approach the lowest of the fist's targets before the stroke, and the clearance how much higher the
+        highest of them was. None where no demo has both."""
+        offsets, actions, travel, approaches, clearances = [], [], [], [], []
+        for va, act in runs:
+            pos = _body_xyz(va, body)
+            fist = act[:, PER_ARM - 1] >= PUSH_FIST
+            moved = np.append(np.linalg.norm(np.diff(pos[:, :2], axis=0), axis=1) >= PUSH_SPEED, False) & fist
+            before = fist & (np.arange(len(act)) < (np.argmax(moved) if moved.any() else 0))
+            if not moved.any() or not before.any():
+                continue
+            offsets.append(act[moved, :3] - pos[moved])
+            actions.append(act[moved])
+            d = (pos[-1] - pos[0]) * np.array([1.0, 1.0, 0.0])
+            travel.append(d / max(np.linalg.norm(d), 1e-9))
+            low = np.flatnonzero(before)[np.argmin(act[before, 2])]
+            approaches.append(act[low, :3] - pos[low])
+            clearances.append(act[before, 2].max() - act[low, 2])
+        if not offsets:
+            return None
+        direction = np.mean(travel, 0)
+        act = np.concatenate(actions)
+        return cls(body, np.concatenate(offsets).mean(0), direction / max(np.linalg.norm(direction), 1e-9),
+                   np.mean(approaches, 0), float(np.mean(clearances)), act[:, 3:PER_ARM - 1].mean(0),
+                   float(act[:, PER_ARM - 1].mean()))
+
+
+def fit_strokes(episodes: Sequence[DemoEpisode], steps: Sequence, bodies: Sequence[str]) -> dict[int, PushStroke]:
+    """Per free push of the plan (`free_push`) whose body the VA observes (`bodies`), its `PushStroke`, fitted on
+    the demos' own frames of the step (before `relabel_pushes`)."""
+    rows = arm_rows([s.arm for s in steps])
+    index = {b: i for i, b in enumerate(bodies)}
+    out = {}
+    for i, s in enumerate(steps):
+        if not free_push(steps, i) or s.body not in index:
+            continue
+        k = ARMS.index(s.arm)
+        runs = []
+        for e in episodes:
+            active = np.flatnonzero([active_row(p, rows[s.arm]) == i for p in e.progress])
+            if len(active):
+                runs.append((e.va[active], e.action[active, k * PER_ARM:(k + 1) * PER_ARM]))
+        if (stroke := PushStroke.fit(index[s.body], runs)) is not None:
+            out[i] = stroke
+    return out
+
+
+def relabel_pushes(episodes: Sequence[DemoEpisode], steps: Sequence, strokes: dict[int, PushStroke]
+                   ) -> list[DemoEpisode]:
+    """The episodes with each frame of a stroked push (`strokes`, by plan step) labelled as the oracle labels it,
+    from the hand the frame shows (`pushing_hand`; the frames must be built with `push_rows`): a waypoint, held
+    until the hand is there. Why: a push's frame targets are a smooth path a centimetre ahead of the hand, and a
+    policy that sees its hand learns "target = here" from them (lh2, the hand in the VA and the oracle's labels as
+    the corrections: the hand stayed in the drawer, 0 of 12 pushes it reached; with its demos relabelled too, 10 of
+    12, README)."""
+    rows = arm_rows([s.arm for s in steps])
+    out = []
+    for e in episodes:
+        action = e.action.copy()
+        for i, stroke in strokes.items():
+            k = ARMS.index(steps[i].arm)
+            for t in np.flatnonzero([active_row(p, rows[steps[i].arm]) == i for p in e.progress]):
+                action[t, k * PER_ARM:k * PER_ARM + 3] = stroke.label(e.va[t], pushing_hand(e.va[t], k))
+                action[t, k * PER_ARM + 3:(k + 1) * PER_ARM - 1] = stroke.rotation
+                action[t, (k + 1) * PER_ARM - 1] = stroke.closure
+        out.append(replace(e, action=action))
+    return out
 
 
 @dataclass(frozen=True)
@@ -251,7 +375,7 @@ class KeyposeOracle:
 
     @classmethod
     def fit(cls, episodes: Sequence[DemoEpisode], steps: Sequence, bodies: Sequence[str],
-            kind: str = "plain") -> "KeyposeOracle":
+            kind: str = "plain", strokes: dict[int, "PushStroke"] | None = None) -> "KeyposeOracle":
         """From demo episodes whose actions are the relabelled goals (`maptca.train.demos.relabel_goals`): the
         label of a step's first frame is where the arm comes to rest, as an offset from the lifted object where
         the lift began, or from the move's, tilt's or release's target body (absolute when the target is not
@@ -311,8 +435,10 @@ class KeyposeOracle:
                 n = max(len(r) for r in runs)
                 padded = np.stack([np.concatenate([r, np.repeat(r[-1:], n - len(r), 0)]) for r in runs])
                 trajectory = padded.mean(0)
+                stroke = (strokes or {}).get(i) if s.pa == "push" else None
                 labels[i] = StepLabel(k, s.pa, ref, trajectory[-1, :3], trajectory[-1, 3:PER_ARM - 1],
-                                      padded[:, :, :3].std(0).max(0), longest, trajectory=trajectory)
+                                      padded[:, :, :3].std(0).max(0), longest, trajectory=trajectory,
+                                      stroke=stroke)
                 continue
             place = None
             if placing and s.pa in PLACE_PAS:
@@ -332,7 +458,8 @@ class KeyposeOracle:
         steps and how each is labelled (the labels' values follow from the demos, which the keys hold)."""
         def how(lab: StepLabel) -> str:
             return ("~trajectory" if lab.trajectory is not None else "") + \
-                (f"~place{list(lab.place.others)}" if lab.place is not None else "")
+                (f"~place{list(lab.place.others)}" if lab.place is not None else "") + \
+                ("~stroke" if lab.stroke is not None else "")
 
         return ",".join(f"{i}:{lab.pa}{how(lab)}" for i, lab in sorted(self.labels.items()))
 
@@ -356,6 +483,14 @@ class KeyposeOracle:
             k = lab.arm
             clock = _clock(va, self.n_bodies, k)
             if stall_factor is not None and clock > stall_factor * lab.longest:
+                continue
+            if lab.stroke is not None:   # from where the hand is
+                if hands is None:
+                    raise ValueError(f"KeyposeOracle.label: plan step {i} (push) is stroked: it needs `hands`")
+                out[k * PER_ARM:k * PER_ARM + 3] = lab.stroke.label(va, hands[k])
+                out[k * PER_ARM + 3:(k + 1) * PER_ARM - 1] = lab.stroke.rotation
+                out[(k + 1) * PER_ARM - 1] = lab.stroke.closure
+                labelled = True
                 continue
             if lab.trajectory is not None:   # the demos' mean action as far into the step
                 out[k * PER_ARM:(k + 1) * PER_ARM] = lab.trajectory[min(int(round(clock * CLOCK_SCALE)),

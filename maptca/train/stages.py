@@ -18,12 +18,14 @@ from maptca.io_utils import atomic_dir
 from maptca.planner.lh_demo_io import LH_META
 from maptca.planner.reward import to_pa_steps
 from maptca.planner.schema import PlannerReply
+from maptca.policy.features import push_rows
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.tracking import Tracker
 from maptca.train.bc import BCConfig, run_key, train_bc
 from maptca.train.build import build_policy, embed_plan
 from maptca.train.checkpoint import load_policy, save_policy
-from maptca.train.dagger import Candidate, DAggerConfig, KeyposeOracle, select_round, train_with_corrections
+from maptca.train.dagger import (Candidate, DAggerConfig, KeyposeOracle, fit_strokes, relabel_pushes, select_round,
+                                 train_with_corrections)
 from maptca.train.dappo import DAPPOConfig, train_dappo
 from maptca.train.demos import body_names, load_lh_demo, split_episodes, to_samples
 from maptca.viz.plots import plot_curves
@@ -51,8 +53,21 @@ class TaskData:
         meta = (self.lh_demo_root / LH_META).read_text()
         return json.dumps([self.partition, self.reply.model_dump_json(), meta, self.horizon])
 
-    def env_spec(self, max_plan_steps: int) -> PolicyEnvSpec:
-        return PolicyEnvSpec(self.task, self.objects, self.reply.model_dump_json(), self.horizon, max_plan_steps)
+    def env_spec(self, max_plan_steps: int, push_hands: bool = False) -> PolicyEnvSpec:
+        return PolicyEnvSpec(self.task, self.objects, self.reply.model_dump_json(), self.horizon, max_plan_steps,
+                             push_hands=push_hands)
+
+
+def load_demos(data: TaskData, push_hands: bool) -> tuple[list, dict]:
+    """The partition's LH_demo episodes and, with `push_hands`, each free push's `PushStroke` (by plan step),
+    fitted on the demos, whose push frames are then relabelled with it (`relabel_pushes`). Both stages read the
+    demos through this, so DA-PPO's demonstration loss sees the labels BC learnt."""
+    episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, data.reply.steps, push_hands=push_hands)
+    if not push_hands:
+        return episodes, {}
+    steps = to_pa_steps(data.reply)
+    strokes = fit_strokes(episodes, steps, body_names(data.lh_demo_root))
+    return relabel_pushes(episodes, steps, strokes), strokes
 
 
 def demo_horizon(lh_demo_root: str | Path, factor: float) -> int:
@@ -106,7 +121,10 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     policy.pt, metrics.json and curves.png to `out_dir` atomically; returns the summary. `run_name`: the MLflow
     run's name, before ``/<partition>``."""
     dagger = dagger or DAggerConfig()
-    episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, data.reply.steps)
+    # only a plan with a free push has hands to show (`push_rows`): the others' policies, and their run keys, stay
+    push_hands = bool(sizes.get("push_hands")) and any(push_rows(data.reply.steps))
+    sizes = {**sizes, "push_hands": push_hands}
+    episodes, strokes = load_demos(data, push_hands)
     step_embeddings = embed_plan(data.reply, data.objects, embedder)
 
     def build():
@@ -117,7 +135,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     S, W = policy.config.max_plan_steps, policy.config.window
     train = to_samples(train_eps, W, S)
     val = to_samples(val_eps, W, S) if val_eps else train.take(slice(0, 0))
-    spec = data.env_spec(S)   # the DAgger rollouts, the validation and the check all run it
+    spec = data.env_spec(S, push_hands)   # the DAgger rollouts, the validation and the check all run it
     inputs = (data.fingerprint, json.dumps(policy.config.to_dict()), str(val_fraction))
     key = run_key(config, *inputs)   # BC's training: no DAgger field changes it
     chain_keys = {cap: run_key(config, *inputs, json.dumps(dagger.chain_fields(cap))) for cap in dagger.stall_factors}
@@ -126,8 +144,8 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
               **({f"dagger.{k}": v for k, v in asdict(dagger).items()} if dagger.rounds else {}),
               "val_fraction": val_fraction, "train_episodes": len(train_eps), "val_episodes": len(val_eps),
               "train_samples": len(train), "horizon": data.horizon}
-    oracles = ([KeyposeOracle.fit(train_eps, to_pa_steps(data.reply), body_names(data.lh_demo_root), kind)
-                for kind in dagger.oracles] if dagger.rounds else [])
+    oracles = ([KeyposeOracle.fit(train_eps, to_pa_steps(data.reply), body_names(data.lh_demo_root), kind,
+                                  strokes=strokes) for kind in dagger.oracles] if dagger.rounds else [])
     # changed DAgger fields or a changed oracle retrain the DAgger rounds (`train_with_corrections`): a new MLflow run
     identities = "|".join(o.identity for o in oracles)
     mlflow_key = f"{key}/{json.dumps(dagger.training_fields())}/{identities}" if oracles else key
@@ -184,13 +202,13 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
     if meta.get("horizon") != data.horizon:
         raise ValueError(f"the BC policy in {bc_dir} was trained for horizon {meta.get('horizon')}, this run uses "
                          f"{data.horizon}: rematerialize bc_checkpoint")
-    episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, data.reply.steps)
+    episodes, _ = load_demos(data, policy.config.push_hands)
     S, W = policy.config.max_plan_steps, policy.config.window
     demos = to_samples(episodes, W, S)
     bc_bytes = (bc_dir / POLICY_FILE).read_bytes()
     key = hashlib.sha256(json.dumps([asdict(config), data.fingerprint]).encode() + bc_bytes).hexdigest()[:16]
     work_dir.mkdir(parents=True, exist_ok=True)
-    spec = data.env_spec(S)
+    spec = data.env_spec(S, policy.config.push_hands)
     params = {**asdict(config), "horizon": data.horizon, "demo_samples": len(demos),
               "bc_checkpoint": str(bc_dir / POLICY_FILE)}
     with tracker.run(f"{run_name}/{data.partition}", tags, params, _mlflow_run_id(work_dir, key)) as run:
