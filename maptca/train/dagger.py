@@ -60,6 +60,7 @@ on validation", Ross et al. 2011). The validation scenes are neither the evaluat
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
@@ -221,10 +222,15 @@ class PushStroke:
         u = self.direction
         return np.array([v[0] * u[0] + v[1] * u[1], -v[0] * u[1] + v[1] * u[0], v[2]])
 
+    @functools.cached_property
+    def _approach_offset(self) -> tuple[np.ndarray, np.ndarray]:
+        """`approach` and `offset` in the push frame (fixed: `label` runs on every labelled frame)."""
+        return self._frame(self.approach), self._frame(self.offset)
+
     def label(self, va: np.ndarray, hand: np.ndarray) -> np.ndarray:
         """The hand's target (3,) in the world, for the VA frame `va` and the hand's position `hand` (3,)."""
         body = _body_xyz(va, self.body)
-        h, a, c = self._frame(hand - body), self._frame(self.approach), self._frame(self.offset)
+        h, (a, c) = self._frame(hand - body), self._approach_offset
         behind = h[0] <= c[0] + PUSH_TOL and abs(h[1] - a[1]) <= PUSH_TOL
         if behind and abs(h[2] - a[2]) <= PUSH_TOL:       # at the push height behind the body: through it
             return body + self.offset + PUSH_LEAD * self.direction
@@ -234,6 +240,10 @@ class PushStroke:
         if h[2] < over - PUSH_TOL:                          # in front of it or beside it, low: straight up first
             return np.array([hand[0], hand[1], body[2] + over])
         return body + self.approach + np.array([0.0, 0.0, self.clearance])   # up: over to behind it
+
+    def action(self, va: np.ndarray, hand: np.ndarray) -> np.ndarray:
+        """The arm's whole label (PER_ARM,): `label`'s target, the stroke's rotation and closure."""
+        return np.concatenate([self.label(va, hand), self.rotation, [self.closure]])
 
     @classmethod
     def fit(cls, body: int, runs: Sequence[tuple[np.ndarray, np.ndarray]]) -> "PushStroke | None":
@@ -265,6 +275,12 @@ class PushStroke:
                    float(act[:, PER_ARM - 1].mean()))
 
 
+def _step_frames(episode: DemoEpisode, arm_rows_: Sequence[int], step: int) -> np.ndarray:
+    """The frames of a demo episode on which plan row `step` is its arm's active step (`arm_rows_`: the arm's
+    rows)."""
+    return np.flatnonzero([active_row(p, arm_rows_) == step for p in episode.progress])
+
+
 def fit_strokes(episodes: Sequence[DemoEpisode], steps: Sequence, bodies: Sequence[str]) -> dict[int, PushStroke]:
     """Per free push of the plan (`free_push`) whose body the VA observes (`bodies`), its `PushStroke`, fitted on
     the demos' own frames of the step (before `relabel_pushes`)."""
@@ -277,7 +293,7 @@ def fit_strokes(episodes: Sequence[DemoEpisode], steps: Sequence, bodies: Sequen
         k = ARMS.index(s.arm)
         runs = []
         for e in episodes:
-            active = np.flatnonzero([active_row(p, rows[s.arm]) == i for p in e.progress])
+            active = _step_frames(e, rows[s.arm], i)
             if len(active):
                 runs.append((e.va[active], e.action[active, k * PER_ARM:(k + 1) * PER_ARM]))
         if (stroke := PushStroke.fit(index[s.body], runs)) is not None:
@@ -299,10 +315,8 @@ def relabel_pushes(episodes: Sequence[DemoEpisode], steps: Sequence, strokes: di
         action = e.action.copy()
         for i, stroke in strokes.items():
             k = ARMS.index(steps[i].arm)
-            for t in np.flatnonzero([active_row(p, rows[steps[i].arm]) == i for p in e.progress]):
-                action[t, k * PER_ARM:k * PER_ARM + 3] = stroke.label(e.va[t], pushing_hand(e.va[t], k))
-                action[t, k * PER_ARM + 3:(k + 1) * PER_ARM - 1] = stroke.rotation
-                action[t, (k + 1) * PER_ARM - 1] = stroke.closure
+            for t in _step_frames(e, rows[steps[i].arm], i):
+                action[t, k * PER_ARM:(k + 1) * PER_ARM] = stroke.action(e.va[t], pushing_hand(e.va[t], k))
         out.append(replace(e, action=action))
     return out
 
@@ -408,7 +422,7 @@ class KeyposeOracle:
             offsets, rotations, opened, runs, longest = [], [], [], [], 0.0
             ends, end_origins = [], []   # a placed step: the VA frame at its end, the target's xy in it
             for e in episodes:
-                active = np.flatnonzero([active_row(p, rows[s.arm]) == i for p in e.progress])
+                active = _step_frames(e, rows[s.arm], i)
                 if not len(active):
                     continue
                 t0 = active[0]
@@ -487,9 +501,7 @@ class KeyposeOracle:
             if lab.stroke is not None:   # from where the hand is
                 if hands is None:
                     raise ValueError(f"KeyposeOracle.label: plan step {i} (push) is stroked: it needs `hands`")
-                out[k * PER_ARM:k * PER_ARM + 3] = lab.stroke.label(va, hands[k])
-                out[k * PER_ARM + 3:(k + 1) * PER_ARM - 1] = lab.stroke.rotation
-                out[(k + 1) * PER_ARM - 1] = lab.stroke.closure
+                out[k * PER_ARM:(k + 1) * PER_ARM] = lab.stroke.action(va, hands[k])
                 labelled = True
                 continue
             if lab.trajectory is not None:   # the demos' mean action as far into the step
