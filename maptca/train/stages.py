@@ -4,6 +4,7 @@ these; so can a script."""
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -53,6 +54,16 @@ class TaskData:
         meta = (self.lh_demo_root / LH_META).read_text()
         return json.dumps([self.partition, self.reply.model_dump_json(), meta, self.horizon])
 
+    @functools.cached_property
+    def pa_steps(self) -> list:
+        """The plan's steps as the env's `PAStep`s (what the oracle and the push strokes are fitted on)."""
+        return to_pa_steps(self.reply)
+
+    @functools.cached_property
+    def bodies(self) -> list[str]:
+        """The VA's body names, in order (`body_names`: opens the LH_demo dataset, so read once)."""
+        return body_names(self.lh_demo_root)
+
     def env_spec(self, max_plan_steps: int, push_hands: bool = False) -> PolicyEnvSpec:
         return PolicyEnvSpec(self.task, self.objects, self.reply.model_dump_json(), self.horizon, max_plan_steps,
                              push_hands=push_hands)
@@ -65,9 +76,8 @@ def load_demos(data: TaskData, push_hands: bool) -> tuple[list, dict]:
     episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, data.reply.steps, push_hands=push_hands)
     if not push_hands:
         return episodes, {}
-    steps = to_pa_steps(data.reply)
-    strokes = fit_strokes(episodes, steps, body_names(data.lh_demo_root))
-    return relabel_pushes(episodes, steps, strokes), strokes
+    strokes = fit_strokes(episodes, data.pa_steps, data.bodies)
+    return relabel_pushes(episodes, data.pa_steps, strokes), strokes
 
 
 def demo_horizon(lh_demo_root: str | Path, factor: float) -> int:
@@ -144,7 +154,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
               **({f"dagger.{k}": v for k, v in asdict(dagger).items()} if dagger.rounds else {}),
               "val_fraction": val_fraction, "train_episodes": len(train_eps), "val_episodes": len(val_eps),
               "train_samples": len(train), "horizon": data.horizon}
-    oracles = ([KeyposeOracle.fit(train_eps, to_pa_steps(data.reply), body_names(data.lh_demo_root), kind,
+    oracles = ([KeyposeOracle.fit(train_eps, data.pa_steps, data.bodies, kind,
                                   strokes=strokes) for kind in dagger.oracles] if dagger.rounds else [])
     # changed DAgger fields or a changed oracle retrain the DAgger rounds (`train_with_corrections`): a new MLflow run
     identities = "|".join(o.identity for o in oracles)
