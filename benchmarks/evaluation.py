@@ -55,6 +55,7 @@ def _policy_and_spec(output_root: str):
         from maptca.planner.planner import scene_bodies
         from maptca.rag.embedder import Embedder
         from maptca.train.build import build_policy, embed_plan
+        from maptca.planner.reward import to_pa_steps
         from maptca.train.demos import load_lh_demo
         from maptca.train.stages import demo_horizon
 
@@ -63,7 +64,7 @@ def _policy_and_spec(output_root: str):
         write_lh_demos([record_teleop_demo(task, s) for s in (0, 1)], root, "bench/lh_teleop_lh1", 25, "bench",
                        scene_bodies(task, objects), {"task": task})
         horizon = demo_horizon(root, 1.5)
-        episodes = load_lh_demo(root, task, horizon, reply.steps)
+        episodes = load_lh_demo(root, task, horizon, to_pa_steps(reply))
         policy = build_policy(episodes, reply, embed_plan(reply, objects, Embedder()), SIZES)
         meta, source = {"horizon": horizon}, "untrained (default sizes)"
     spec = PolicyEnvSpec(task, tuple(objects), reply.model_dump_json(), int(meta["horizon"]),

@@ -137,6 +137,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--build", action="store_true", help="build the data even when it is on disk")
     args = ap.parse_args(argv)
 
+    from maptca.planner.reward import to_pa_steps
     from maptca.policy.runtime import PolicyEnvSpec
     from maptca.rag.embedder import Embedder
     from maptca.sim.tasks import variant
@@ -167,7 +168,7 @@ def main(argv: list[str] | None = None) -> dict:
             reply, root = _build(tmp, embedder)
             source = "built"
         horizon = demo_horizon(root, HORIZON_FACTOR)
-        episodes = load_lh_demo(root, task, horizon, reply.steps)
+        episodes = load_lh_demo(root, task, horizon, to_pa_steps(reply))
         torch.manual_seed(0)
         policy = build_policy(episodes, reply, embed_plan(reply, objects, embedder), SIZES)
         S, W = policy.config.max_plan_steps, policy.config.window

@@ -73,7 +73,7 @@ def lh1(smoke_dpa, rag, tmp_path_factory):
                           meta={"task": task, "objects": list(objects), "success_rate": 2 / len(demos),
                                 "tries": len(demos)})
     data = TaskData("lh1", task, tuple(objects), reply, root, demo_horizon(root, 1.0))
-    episodes = load_lh_demo(root, task, data.horizon, reply.steps)
+    episodes = load_lh_demo(root, task, data.horizon, data.pa_steps)
     embeddings = embed_plan(reply, objects, embedder)
     torch.manual_seed(0)
     policy = build_policy(episodes, reply, embeddings, SIZES)

@@ -155,18 +155,11 @@ class VAFeatures:
                          for t, (s, e, p) in enumerate(zip(states, env_states, progress))])
 
 
-def _step_body(step) -> str:
-    """The body of a plan step of either kind: the env's `PAStep` (``body``) or the planner's `PlanStep`
-    (``object``)."""
-    return step.body if hasattr(step, "body") else step.object
-
-
 def free_push(steps: Sequence, i: int) -> bool:
-    """Whether plan step i pushes a body its arm has not grasped (a drawer, a tray; not a cup slid along in the
-    hand, which goes where the hand goes)."""
+    """Whether plan step i (of the env's `PAStep`s) pushes a body its arm has not grasped (a drawer, a tray; not a
+    cup slid along in the hand, which goes where the hand goes)."""
     s = steps[i]
-    return s.pa == "push" and not any(p.arm == s.arm and p.pa == "grasp" and _step_body(p) == _step_body(s)
-                                      for p in steps[:i])
+    return s.pa == "push" and not any(p.arm == s.arm and p.pa == "grasp" and p.body == s.body for p in steps[:i])
 
 
 def pushing_hand(frame: np.ndarray, arm: int) -> np.ndarray:
@@ -177,7 +170,7 @@ def pushing_hand(frame: np.ndarray, arm: int) -> np.ndarray:
 
 
 def push_rows(steps: Sequence) -> list[list[int]]:
-    """Per arm (`ARMS` order), the plan rows of its free pushes (`free_push`)."""
+    """Per arm (`ARMS` order), the plan rows of its free pushes (`free_push`; `steps`: the env's `PAStep`s)."""
     return [[i for i, s in enumerate(steps) if s.arm == arm and free_push(steps, i)] for arm in ARMS]
 
 

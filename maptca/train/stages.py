@@ -73,7 +73,7 @@ def load_demos(data: TaskData, push_hands: bool) -> tuple[list, dict]:
     """The partition's LH_demo episodes and, with `push_hands`, each free push's `PushStroke` (by plan step),
     fitted on the demos, whose push frames are then relabelled with it (`relabel_pushes`). Both stages read the
     demos through this, so DA-PPO's demonstration loss sees the labels BC learnt."""
-    episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, data.reply.steps, push_hands=push_hands)
+    episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, data.pa_steps, push_hands=push_hands)
     if not push_hands:
         return episodes, {}
     strokes = fit_strokes(episodes, data.pa_steps, data.bodies)
@@ -132,7 +132,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     run's name, before ``/<partition>``."""
     dagger = dagger or DAggerConfig()
     # only a plan with a free push has hands to show (`push_rows`): the others' policies, and their run keys, stay
-    push_hands = bool(sizes.get("push_hands")) and any(push_rows(data.reply.steps))
+    push_hands = bool(sizes.get("push_hands")) and any(push_rows(data.pa_steps))
     sizes = {**sizes, "push_hands": push_hands}
     episodes, strokes = load_demos(data, push_hands)
     step_embeddings = embed_plan(data.reply, data.objects, embedder)
