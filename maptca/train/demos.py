@@ -133,8 +133,8 @@ def load_lh_demo(root: str | Path, task: str, horizon: int, steps: Sequence, rob
                  goal_pas: Sequence[str] = GOAL_PAS, pause_pas: Sequence[str] = PAUSE_PAS,
                  push_hands: bool = False) -> list[DemoEpisode]:
     """Every episode of the LH_demo dataset at `root`, featurised for the policy (VA time scale `horizon`;
-    `steps`: the plan's steps as the env's `PAStep`s, `to_pa_steps`; actions relabelled by `relabel_goals` with `goal_pas` and `pause_pas`;
-    `push_hands`: the VA frames hold the hands while pushing, `VAFeatures`)."""
+    `steps`: the plan's steps as the env's `PAStep`s, `to_pa_steps`; actions relabelled by `relabel_goals` with
+    `goal_pas` and `pause_pas`; `push_hands`: the VA frames hold the hands while pushing, `VAFeatures`)."""
     dataset = load_lerobot(root)
     data = read_columns(dataset, "episode_index", OBS_STATE, OBS_ENV_STATE, PLAN_PROGRESS, REWARD_NOW,
                         ACTION_TASK_SPACE, TARGET_POSE)
