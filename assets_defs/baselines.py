@@ -83,7 +83,8 @@ def _train_baseline(context: AssetExecutionContext, config: BaselineCheckpointCo
                               tracker, training_tags(context, f"{method}/bc", BASELINE_CODE_VERSION),
                               checkpoint_eval(config.bc, storage), Embedder(),
                               on_epoch_end=lambda e: context.log.info(f"{method} BC epoch {e}/{epochs}"),
-                              run_name=f"{asset_name}/bc", dagger=dagger_settings(config.bc))
+                              run_name=f"{asset_name}/bc", dagger=dagger_settings(config.bc),
+                              extra_seeds=config.bc.extra_seeds)
     summary = run_dappo_stage(data, bc_out, ppo_settings(config.dappo), out,
                               storage.path("work", asset_name, task, "dappo"), tracker,
                               training_tags(context, method, BASELINE_CODE_VERSION),

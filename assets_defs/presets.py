@@ -32,7 +32,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "bc_checkpoint": {"config": {"epochs": 25, "window": 8, "d_model": 128, "lh_layers": 2, "threads": 2,
                                      "eval_episodes": 25, "eval_envs": 25, "dagger_rounds": 1,
                                      "dagger_stall_factors": [1.5, None],
-                                     "dagger_oracles": ["plain", "grasps", "grasps+place"]}},
+                                     "dagger_oracles": ["plain", "grasps", "grasps+place"], "extra_seeds": [1]}},
         "dappo_checkpoint": {"config": {"iterations": 5, "num_envs": 8, "eval_episodes": 25, "eval_envs": 25,
                                         "val_episodes": 25}},
     }},
@@ -61,7 +61,7 @@ def _with_baselines(ops: dict[str, Any], evaluation: dict[str, Any], check_episo
         ops[name]["config"]["bc"]["eval_episodes"] = check_episodes
         # DAgger (not in the paper) is MAP-TCA's only: the baselines train as published; it would double the
         # added training time (their config can switch it on: --set tca_checkpoint.bc.dagger_rounds=1)
-        for field in ("dagger_rounds", "dagger_stall_factors", "dagger_oracles"):
+        for field in ("dagger_rounds", "dagger_stall_factors", "dagger_oracles", "extra_seeds"):
             ops[name]["config"]["bc"].pop(field, None)
         # so is DA-PPO's validation against BC (with no DAgger validation in the cache, it would cost them two
         # evaluations a task): their DA-PPO policy is kept, as published

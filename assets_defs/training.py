@@ -102,6 +102,10 @@ class BCCheckpointConfig(_TrainingConfig):
     dagger_val_episodes: int = Field(default=25, ge=0, description="validation scenes (seeds from 30000) that BC's "
                                      "and every chain's rounds' policies run; the best is the checkpoint (0: the "
                                      "last chain's last round)")
+    extra_seeds: list[int] = Field(default=[], description="further seeds at which the candidate the validation "
+                                   "keeps is trained again from scratch (its held-out split, weights, batches and "
+                                   "DAgger scenes' corrections); the validation then keeps the best of all "
+                                   "(needs dagger_val_episodes > 0)")
 
 
 class DAPPOCheckpointConfig(_TrainingConfig):
@@ -170,8 +174,10 @@ def dagger_settings(config: BCCheckpointConfig):
 
 
 def dagger_trainings(config: BCCheckpointConfig) -> int:
-    """The trainings of a BC stage: BC's, then one per DAgger round of each chain (a stall cap and an oracle)."""
-    return 1 + config.dagger_rounds * len(dagger_settings(config).chains)
+    """The trainings of a BC stage at most: BC's, then one per DAgger round of each chain (a stall cap and an
+    oracle), then BC's and the kept chain's rounds again at each extra seed."""
+    return (1 + config.dagger_rounds * len(dagger_settings(config).chains)
+            + (1 + config.dagger_rounds) * len(config.extra_seeds))
 
 
 def ppo_settings(config: DAPPOCheckpointConfig):
@@ -248,7 +254,7 @@ def bc_checkpoint(context: AssetExecutionContext, config: BCCheckpointConfig, st
                            storage.tracker(partition), training_tags(context, "MAP-TCA/bc", BC_CODE_VERSION),
                            checkpoint_eval(config, storage), Embedder(),
                            on_epoch_end=lambda e: context.log.info(f"BC epoch {e}/{epochs}"),
-                           dagger=dagger_settings(config))
+                           dagger=dagger_settings(config), extra_seeds=config.extra_seeds)
     context.log.info(f"BC {partition}: val loss {summary['final']['losses/bc_val_loss']:.4f}, "
                      f"PA success {summary['eval']['average_pa_success']:.2f}")
     return MaterializeResult(metadata=training_metadata(summary, out))

@@ -9,6 +9,7 @@ import copy
 import dataclasses
 import json
 import math
+import re
 import shutil
 from types import SimpleNamespace
 
@@ -20,7 +21,7 @@ from maptca.train.bc import BCConfig, train_bc
 from maptca.train.build import build_policy, embed_plan
 from maptca.train.checkpoint import CheckpointError, load_file, load_policy, resume_state, save_atomic, save_policy
 from maptca.train.dappo import DAPPOConfig, train_dappo
-from maptca.train.demos import load_lh_demo, to_samples
+from maptca.train.demos import load_lh_demo, split_episodes, to_samples
 
 SIZES = {"window": 2, "d_model": 32, "n_heads": 4}   # the smoke preset's
 
@@ -996,6 +997,59 @@ def test_bc_stage_with_dagger_logs_every_rounds_epochs_and_its_settings(lh1, tmp
     assert [m.value for m in sorted(val, key=lambda m: m.step)] == summary["dagger_val_pa_success"]
     assert len(val) == 2 and summary["dagger_kept"] == summary["dagger_candidates"][
         int(np.argmax(summary["dagger_val_pa_success"]))]
+
+
+def test_bc_stage_trains_the_kept_chain_again_at_each_extra_seed_and_keeps_the_best(lh1, tmp_path, monkeypatch):
+    from mlflow.tracking import MlflowClient
+
+    from maptca.tracking import Tracker
+    from maptca.train import stages
+    from maptca.train.dagger import DAggerConfig
+
+    # tiny policies all validate at 0, and a tie keeps BC: here the validation keeps the last candidate instead,
+    # so that seed 0's DAgger round is what trains again (the scores are the real validation's)
+    real = stages.select_round
+    monkeypatch.setattr(stages, "select_round", lambda policies, *a, **k: (len(policies) - 1, real(policies, *a, **k)[1]))
+    dagger = DAggerConfig(rounds=1, episodes=1, num_envs=1, val_episodes=1)
+    tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
+    cfg = BCConfig(epochs=2, batch_size=128, threads=1)
+    summary = stages.run_bc_stage(lh1.data, SIZES, cfg, 0.5, tmp_path / "out", tmp_path / "work", tracker, {},
+                                  stages.CheckpointEval(1, 10_000, num_envs=1), lh1.embedder, dagger=dagger,
+                                  extra_seeds=(1,))
+    names, scores = summary["dagger_candidates"], summary["dagger_val_pa_success"]
+    # seed 0's candidates as without extra seeds, then the kept one's chain (BC, its round) again at seed 1
+    assert names == ["bc", "round1/stall1.5", "seed1/bc", "seed1/round1/stall1.5"] and len(scores) == 4
+    assert summary["dagger_kept"] == "seed1/round1/stall1.5" and summary["dagger_corrections"][3] >= 0
+    assert {p.name for p in (tmp_path / "work" / "seed1").glob("*.pt")} == {
+        "training_state_round0.pt", "training_state_round1_stall1.5.pt", "corrections_round1_stall1.5.pt"}
+    assert [r["epoch"] for r in summary["history"]] == list(range(1, 9))
+    assert [r.get("stage_seed") for r in summary["history"]] == [None] * 4 + [1] * 4
+    # seed 1 is another training (its own split, weights and batches), not a copy of seed 0's
+    assert summary["history"][4]["losses/bc_train_loss"] != summary["history"][0]["losses/bc_train_loss"]
+    # the summary's samples are the kept seed's split
+    held_in, held_out = split_episodes(load_lh_demo(lh1.data.lh_demo_root, lh1.data.task, lh1.data.horizon,
+                                                    lh1.data.pa_steps), 0.5, 1)
+    W, S = lh1.policy.config.window, lh1.policy.config.max_plan_steps
+    assert (summary["train_samples"], summary["val_samples"]) == (len(to_samples(held_in, W, S)),
+                                                                  len(to_samples(held_out, W, S)))
+    run = MlflowClient(tracking_uri=tracker.uri).get_run(summary["mlflow_run_id"])
+    assert run.data.params["extra_seeds"] == "[1]"
+    val = MlflowClient(tracking_uri=tracker.uri).get_metric_history(run.info.run_id, "dagger/val_average_pa_success")
+    assert [m.value for m in sorted(val, key=lambda m: m.step)] == scores
+
+
+@pytest.mark.parametrize("extra_seeds, val_episodes, bad", [((1,), 0, "val_episodes 0"), ((0,), 1, "[0]"),
+                                                            ((2, 2), 1, "[2, 2]")])
+def test_bc_stage_rejects_extra_seeds_it_cannot_choose_among(lh1, tmp_path, extra_seeds, val_episodes, bad):
+    from maptca.tracking import Tracker
+    from maptca.train.dagger import DAggerConfig
+    from maptca.train.stages import CheckpointEval, run_bc_stage
+
+    with pytest.raises(ValueError, match=re.escape(bad)):
+        run_bc_stage(lh1.data, SIZES, BCConfig(epochs=1), 0.5, tmp_path / "out", tmp_path / "work",
+                     Tracker(tmp_path / "mlflow", "maptca/lh1"), {}, CheckpointEval(1, 10_000, num_envs=1),
+                     lh1.embedder, dagger=DAggerConfig(rounds=1, val_episodes=val_episodes), extra_seeds=extra_seeds)
+    assert not (tmp_path / "out").exists()
 
 
 def test_paired_gain_is_the_mean_per_scene_difference_and_its_standard_error():

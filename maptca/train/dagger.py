@@ -603,10 +603,16 @@ class Candidate:
     stall_factor: float | None = None
     corrections: int = 0   # the correction samples its training set held
     oracle: str = "plain"
+    seed: int | None = None   # the stage's seed where it is a reseeded one's (`run_bc_stage`'s `extra_seeds`)
 
     @property
     def name(self) -> str:
-        return "bc" if self.round == 0 else f"round{self.round}/{chain_tag(self.stall_factor, self.oracle)}"
+        name = "bc" if self.round == 0 else f"round{self.round}/{chain_tag(self.stall_factor, self.oracle)}"
+        return name if self.seed is None else f"seed{self.seed}/{name}"
+
+    def chain_only(self, dagger: DAggerConfig) -> DAggerConfig:
+        """`dagger` with this candidate's chain alone, up to its round (none for BC's): what trains it again."""
+        return replace(dagger, rounds=self.round, stall_factors=(self.stall_factor,), oracles=(self.oracle,))
 
 
 def chain_tag(cap: float | None, oracle: str) -> str:

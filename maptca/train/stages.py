@@ -9,7 +9,8 @@ import hashlib
 import json
 import logging
 import math
-from dataclasses import asdict, dataclass
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ from maptca.planner.schema import PlannerReply
 from maptca.policy.features import push_rows
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.tracking import Tracker
-from maptca.train.bc import BCConfig, run_key, train_bc
+from maptca.train.bc import BCConfig, BCResult, run_key, train_bc
 from maptca.train.build import build_policy, embed_plan
 from maptca.train.checkpoint import load_policy, save_policy
 from maptca.train.dagger import (Candidate, DAggerConfig, KeyposeOracle, fit_strokes, relabel_pushes, select_round,
@@ -124,19 +125,29 @@ def _mlflow_run_id(work: Path, key: str) -> str | None:
     return None
 
 
-def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: float, out_dir: Path, work_dir: Path,
-                 tracker: Tracker, tags: dict[str, str], evaluation: CheckpointEval, embedder,
-                 on_epoch_end=None, run_name: str = "bc_checkpoint", dagger: DAggerConfig | None = None) -> dict:
-    """BC on LH_demo (then `dagger.rounds` rounds of keypose-oracle corrections, `maptca.train.dagger`): writes
-    policy.pt, metrics.json and curves.png to `out_dir` atomically; returns the summary. `run_name`: the MLflow
-    run's name, before ``/<partition>``."""
-    dagger = dagger or DAggerConfig()
-    # only a plan with a free push has hands to show (`push_rows`): the others' policies, and their run keys, stay
-    push_hands = bool(sizes.get("push_hands")) and any(push_rows(data.pa_steps))
-    sizes = {**sizes, "push_hands": push_hands}
-    episodes, strokes = load_demos(data, push_hands)
-    step_embeddings = embed_plan(data.reply, data.objects, embedder)
+@dataclass
+class _SeedStage:
+    """What one seed of a BC stage trained: its policies and candidates (BC's first), the history of its
+    trainings, and its training and held-out samples."""
 
+    policies: list
+    candidates: list[Candidate]
+    result: BCResult
+    train_samples: int
+    val_samples: int
+
+
+def _bc_inputs(data: TaskData, policy_config: dict, val_fraction: float) -> tuple[str, ...]:
+    """What BC's run key hashes besides its config: the plan and demos, the policy's sizes, the split."""
+    return data.fingerprint, json.dumps(policy_config), str(val_fraction)
+
+
+def _train_seed(data: TaskData, episodes: list, strokes: dict, step_embeddings, sizes: dict, config: BCConfig,
+                val_fraction: float, dagger: DAggerConfig, spec: PolicyEnvSpec, work_dir: Path, metrics,
+                on_epoch_end, oracles: list | None = None) -> _SeedStage:
+    """BC at `config.seed` (its weights, batches and held-out split), then `dagger`'s chains with `oracles`
+    (None: fitted here on this seed's training demos); every training resumes from its own state file in
+    `work_dir` under a run key of its inputs."""
     def build():
         return build_policy(episodes, data.reply, step_embeddings, sizes, seed=config.seed)
 
@@ -145,38 +156,96 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     S, W = policy.config.max_plan_steps, policy.config.window
     train = to_samples(train_eps, W, S)
     val = to_samples(val_eps, W, S) if val_eps else train.take(slice(0, 0))
-    spec = data.env_spec(S, push_hands)   # the DAgger rollouts, the validation and the check all run it
-    inputs = (data.fingerprint, json.dumps(policy.config.to_dict()), str(val_fraction))
+    inputs = _bc_inputs(data, policy.config.to_dict(), val_fraction)
     key = run_key(config, *inputs)   # BC's training: no DAgger field changes it
-    chain_keys = {cap: run_key(config, *inputs, json.dumps(dagger.chain_fields(cap))) for cap in dagger.stall_factors}
     work_dir.mkdir(parents=True, exist_ok=True)
-    params = {**asdict(config), **{f"tca.{k}": v for k, v in policy.config.to_dict().items()},
+    if oracles is None:
+        oracles = fit_oracles(data, train_eps, strokes, dagger)
+    if not oracles:
+        result = train_bc(policy, train, val, config, work_dir / STATE_FILE, key, metrics=metrics,
+                          on_epoch_end=on_epoch_end)
+        return _SeedStage([policy], [Candidate(0)], result, len(train), len(val))
+    chain_keys = {cap: run_key(config, *inputs, json.dumps(dagger.chain_fields(cap))) for cap in dagger.stall_factors}
+    policies, candidates, result = train_with_corrections(build, train, val, config, dagger, spec, oracles, work_dir,
+                                                          key, chain_keys, metrics=metrics, on_epoch_end=on_epoch_end)
+    return _SeedStage(policies, candidates, result, len(train), len(val))
+
+
+def fit_oracles(data: TaskData, train_eps: list, strokes: dict, dagger: DAggerConfig) -> list[KeyposeOracle]:
+    """The keypose oracles of `dagger.oracles`, fitted on the training demos (none without DAgger rounds)."""
+    return ([KeyposeOracle.fit(train_eps, data.pa_steps, data.bodies, kind, strokes=strokes)
+             for kind in dagger.oracles] if dagger.rounds else [])
+
+
+def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: float, out_dir: Path, work_dir: Path,
+                 tracker: Tracker, tags: dict[str, str], evaluation: CheckpointEval, embedder,
+                 on_epoch_end=None, run_name: str = "bc_checkpoint", dagger: DAggerConfig | None = None,
+                 extra_seeds: Sequence[int] = ()) -> dict:
+    """BC on LH_demo (then `dagger.rounds` rounds of keypose-oracle corrections, `maptca.train.dagger`): writes
+    policy.pt, metrics.json and curves.png to `out_dir` atomically; returns the summary. `run_name`: the MLflow
+    run's name, before ``/<partition>``.
+
+    With `extra_seeds`, the candidate the validation keeps at `config.seed` is trained again from scratch at each
+    of them (its whole chain: the held-out split, BC's weights and batches, the DAgger scenes its BC policy
+    drives, the retraining), and the validation then keeps the best of all the candidates. A stage's figure moves
+    by about +-0.05 with its seed, and its validation ranks the seeds as the test scenes do (lh4's chain at seeds
+    0 / 1 / 2: validation 0.747 / 0.76 / 0.689, test 0.751 / 0.80 / 0.707; docs/experiments.md)."""
+    dagger = dagger or DAggerConfig()
+    if extra_seeds and not dagger.val_episodes:
+        raise ValueError(f"extra_seeds {list(extra_seeds)!r} need validation scenes to choose among the seeds; "
+                         f"got DAggerConfig.val_episodes {dagger.val_episodes!r}")
+    if config.seed in extra_seeds or len(set(extra_seeds)) < len(extra_seeds):
+        raise ValueError(f"extra_seeds must be distinct and differ from the stage's seed {config.seed}; "
+                         f"got {list(extra_seeds)!r}")
+    # only a plan with a free push has hands to show (`push_rows`): the others' policies, and their run keys, stay
+    push_hands = bool(sizes.get("push_hands")) and any(push_rows(data.pa_steps))
+    sizes = {**sizes, "push_hands": push_hands}
+    episodes, strokes = load_demos(data, push_hands)
+    step_embeddings = embed_plan(data.reply, data.objects, embedder)
+    config_dict = build_policy(episodes, data.reply, step_embeddings, sizes, seed=config.seed).config.to_dict()
+    train_eps, val_eps = split_episodes(episodes, val_fraction, config.seed)
+    spec = data.env_spec(config_dict["max_plan_steps"], push_hands)   # the rollouts, validations and check run it
+    params = {**asdict(config), **{f"tca.{k}": v for k, v in config_dict.items()},
               **({f"dagger.{k}": v for k, v in asdict(dagger).items()} if dagger.rounds else {}),
+              **({"extra_seeds": list(extra_seeds)} if extra_seeds else {}),
               "val_fraction": val_fraction, "train_episodes": len(train_eps), "val_episodes": len(val_eps),
-              "train_samples": len(train), "horizon": data.horizon}
-    oracles = ([KeyposeOracle.fit(train_eps, data.pa_steps, data.bodies, kind,
-                                  strokes=strokes) for kind in dagger.oracles] if dagger.rounds else [])
+              "horizon": data.horizon}
+    oracles = fit_oracles(data, train_eps, strokes, dagger)
     # changed DAgger fields or a changed oracle retrain the DAgger rounds (`train_with_corrections`): a new MLflow run
+    key = run_key(config, *_bc_inputs(data, config_dict, val_fraction))
     identities = "|".join(o.identity for o in oracles)
     mlflow_key = f"{key}/{json.dumps(dagger.training_fields())}/{identities}" if oracles else key
+    mlflow_key += f"/seeds{list(extra_seeds)}" if extra_seeds else ""
+    work_dir.mkdir(parents=True, exist_ok=True)
     with tracker.run(f"{run_name}/{data.partition}", tags, params, _mlflow_run_id(work_dir, mlflow_key)) as run:
         (work_dir / MLFLOW_RUN_FILE).write_text(f"{mlflow_key} {run.run_id}")
-        candidates, chosen, val_scores = [Candidate(0)], 0, []
-        if oracles:
-            policies, candidates, result = train_with_corrections(
-                build, train, val, config, dagger, spec, oracles, work_dir, key, chain_keys, metrics=run,
-                on_epoch_end=on_epoch_end)
+        stage = _train_seed(data, episodes, strokes, step_embeddings, sizes, config, val_fraction, dagger, spec,
+                            work_dir, run, on_epoch_end, oracles)
+        stages, policies, candidates = [stage], list(stage.policies), list(stage.candidates)
+        chosen, val_scores = select_round(policies, spec, dagger, evaluation.cache_dir) if oracles else (0, [])
+        history, resumed = list(stage.result.history), stage.result.resumed_from_epoch
+        for seed in extra_seeds:   # the kept candidate's chain again, from scratch, at each further seed
+            redo, offset = candidates[chosen].chain_only(dagger), len(history)
+            log.info("BC stage %s: %s again at seed %d", data.partition, candidates[chosen].name, seed)
+            stage = _train_seed(data, episodes, strokes, step_embeddings, sizes, replace(config, seed=seed),
+                                val_fraction, redo, spec, work_dir / f"seed{seed}",
+                                lambda row, epoch, o=offset: run(row, o + epoch),
+                                None if on_epoch_end is None else (lambda e, o=offset: on_epoch_end(o + e)))
+            stages.append(stage)
+            policies += stage.policies
+            candidates += [replace(c, seed=seed) for c in stage.candidates]
+            history += [{**row, "epoch": offset + row["epoch"], "stage_seed": seed} for row in stage.result.history]
+            resumed = max(resumed, offset + stage.result.resumed_from_epoch if stage.result.resumed_from_epoch else 0)
+        if extra_seeds:
             chosen, val_scores = select_round(policies, spec, dagger, evaluation.cache_dir)
-            policy = policies[chosen]
-            for i, score in enumerate(val_scores):   # step: the candidate's index (BC 0, then each chain's rounds)
-                run({"dagger/val_average_pa_success": score}, i)
-        else:
-            result = train_bc(policy, train, val, config, work_dir / STATE_FILE, key, metrics=run,
-                              on_epoch_end=on_epoch_end)
+        for i, score in enumerate(val_scores):   # step: the candidate's index (BC 0, then each chain's rounds)
+            run({"dagger/val_average_pa_success": score}, i)
+        policy, result = policies[chosen], BCResult(history, resumed)
+        kept_stage = next(st for st in stages if any(p is policy for p in st.policies))
         ev = evaluation.run(policy, spec)
         summary = {"method": "bc", "partition": data.partition, "final": result.final, "history": result.history,
-                   "eval": _eval_summary(ev), "horizon": data.horizon, "train_samples": len(train),
-                   "val_samples": len(val), "dagger_candidates": [c.name for c in candidates],
+                   "eval": _eval_summary(ev), "horizon": data.horizon, "train_samples": kept_stage.train_samples,
+                   "val_samples": kept_stage.val_samples, "dagger_candidates": [c.name for c in candidates],
                    "dagger_corrections": [c.corrections for c in candidates], "dagger_val_pa_success": val_scores,
                    "dagger_kept": candidates[chosen].name, "params": params,
                    "mlflow_run_id": run.run_id, "resumed_from_epoch": result.resumed_from_epoch}
