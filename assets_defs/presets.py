@@ -32,7 +32,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "bc_checkpoint": {"config": {"epochs": 25, "window": 8, "d_model": 128, "lh_layers": 2, "threads": 2,
                                      "eval_episodes": 25, "eval_envs": 25, "dagger_rounds": 1,
                                      "dagger_stall_factors": [1.5, None],
-                                     "dagger_oracles": ["plain", "grasps", "grasps+place"], "extra_seeds": [1]}},
+                                     "dagger_oracles": ["plain", "grasps", "grasps+place"], "extra_seeds": [1, 2]}},
         "dappo_checkpoint": {"config": {"iterations": 5, "num_envs": 8, "eval_episodes": 25, "eval_envs": 25,
                                         "val_episodes": 25}},
     }},
