@@ -1038,6 +1038,20 @@ def test_bc_stage_trains_the_kept_chain_again_at_each_extra_seed_and_keeps_the_b
     assert [m.value for m in sorted(val, key=lambda m: m.step)] == scores
 
 
+def test_bc_stage_without_dagger_validates_bc_at_each_extra_seed(lh1, tmp_path):
+    from maptca.tracking import Tracker
+    from maptca.train.dagger import DAggerConfig
+    from maptca.train.stages import CheckpointEval, run_bc_stage
+
+    summary = run_bc_stage(lh1.data, SIZES, BCConfig(epochs=2, batch_size=128, threads=1), 0.5, tmp_path / "out",
+                           tmp_path / "work", Tracker(tmp_path / "mlflow", "maptca/lh1"), {},
+                           CheckpointEval(1, 10_000, num_envs=1), lh1.embedder,
+                           dagger=DAggerConfig(rounds=0, val_episodes=1), extra_seeds=(3,))
+    assert summary["dagger_candidates"] == ["bc", "seed3/bc"] and len(summary["dagger_val_pa_success"]) == 2
+    assert (tmp_path / "work" / "seed3" / "training_state.pt").exists()
+    assert summary["dagger_kept"] == summary["dagger_candidates"][int(np.argmax(summary["dagger_val_pa_success"]))]
+
+
 @pytest.mark.parametrize("extra_seeds, val_episodes, bad", [((1,), 0, "val_episodes 0"), ((0,), 1, "[0]"),
                                                             ((2, 2), 1, "[2, 2]")])
 def test_bc_stage_rejects_extra_seeds_it_cannot_choose_among(lh1, tmp_path, extra_seeds, val_episodes, bad):
