@@ -1009,7 +1009,8 @@ def test_bc_stage_trains_the_kept_chain_again_at_each_extra_seed_and_keeps_the_b
     # tiny policies all validate at 0, and a tie keeps BC: here the validation keeps the last candidate instead,
     # so that seed 0's DAgger round is what trains again (the scores are the real validation's)
     real = stages.select_round
-    monkeypatch.setattr(stages, "select_round", lambda policies, *a, **k: (len(policies) - 1, real(policies, *a, **k)[1]))
+    monkeypatch.setattr(stages, "select_round",
+                        lambda policies, *a, **k: (len(policies) - 1, real(policies, *a, **k)[1]))
     dagger = DAggerConfig(rounds=1, episodes=1, num_envs=1, val_episodes=1)
     tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
     cfg = BCConfig(epochs=2, batch_size=128, threads=1)
