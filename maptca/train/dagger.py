@@ -161,6 +161,11 @@ class DAggerConfig:
         start = self.seed0 + 1000 * (round_ - 1)
         return list(range(start, start + self.episodes))
 
+    @property
+    def val_seeds(self) -> list[int]:
+        """The validation scenes every candidate runs."""
+        return list(range(self.val_seed0, self.val_seed0 + self.val_episodes))
+
     def training_fields(self) -> dict:
         """The fields the trainings depend on (a run key's part): the validation only picks among them."""
         return {k: v for k, v in asdict(self).items() if not k.startswith("val_")}
@@ -694,16 +699,19 @@ def train_with_corrections(build: Callable[[], TCAPolicy], demos: Samples, val: 
 
 
 def select_round(policies: Sequence[TCAPolicy], spec: PolicyEnvSpec, dagger: DAggerConfig,
-                 cache_dir: Path | None = None, num_workers: int | None = None) -> tuple[int, list[float]]:
+                 cache_dir: Path | None = None, num_workers: int | None = None,
+                 scored: Sequence[float] = ()) -> tuple[int, list[float]]:
     """The index of the policy (of `train_with_corrections`'s) with the highest average PA success on the
     validation scenes, the earliest of a tie (BC, then the chains in `DAggerConfig.chains`' order: the oracles
     in `DAggerConfig.oracles`' order, the capped chains, with fewer corrections, first), and every policy's score; the
-    last policy, and no scores, with `val_episodes` 0."""
+    last policy, and no scores, with `val_episodes` 0. `scored`: the scores of the first policies, already
+    validated (only the rest run)."""
     if not dagger.val_episodes or len(policies) == 1:
         return len(policies) - 1, []
-    seeds = list(range(dagger.val_seed0, dagger.val_seed0 + dagger.val_episodes))
-    best, scores = best_on_validation(policies, spec, seeds, dagger.num_envs, num_workers, cache_dir)
-    log.info("DAgger validation (%d scenes): average PA success %s; policy %d kept", len(seeds),
+    scores = list(scored) + best_on_validation(policies[len(scored):], spec, dagger.val_seeds, dagger.num_envs,
+                                               num_workers, cache_dir)[1]
+    best = int(np.argmax(scores))
+    log.info("DAgger validation (%d scenes): average PA success %s; policy %d kept", dagger.val_episodes,
              " / ".join(f"{s:.3f}" for s in scores), best)
     return best, scores
 

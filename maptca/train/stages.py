@@ -137,38 +137,49 @@ class _SeedStage:
     val_samples: int
 
 
-def _bc_inputs(data: TaskData, policy_config: dict, val_fraction: float) -> tuple[str, ...]:
-    """What BC's run key hashes besides its config: the plan and demos, the policy's sizes, the split."""
-    return data.fingerprint, json.dumps(policy_config), str(val_fraction)
+@dataclass
+class _SeedSetup:
+    """One seed's BC inputs: the fresh policy (its sizes), the held-out split and its samples, BC's run key."""
+
+    build: object            # () -> a fresh policy with this seed's initial weights
+    policy: object
+    train_eps: list
+    train: object
+    val: object
+    inputs: tuple[str, ...]  # what the run keys hash besides the config
+    key: str                 # BC's training: no DAgger field changes it
+
+    @classmethod
+    def make(cls, data: TaskData, episodes: list, step_embeddings, sizes: dict, config: BCConfig,
+             val_fraction: float) -> "_SeedSetup":
+        def build():
+            return build_policy(episodes, data.reply, step_embeddings, sizes, seed=config.seed)
+
+        policy = build()
+        train_eps, val_eps = split_episodes(episodes, val_fraction, config.seed)
+        S, W = policy.config.max_plan_steps, policy.config.window
+        train = to_samples(train_eps, W, S)
+        val = to_samples(val_eps, W, S) if val_eps else train.take(slice(0, 0))
+        inputs = (data.fingerprint, json.dumps(policy.config.to_dict()), str(val_fraction))
+        return cls(build, policy, train_eps, train, val, inputs, run_key(config, *inputs))
 
 
-def _train_seed(data: TaskData, episodes: list, strokes: dict, step_embeddings, sizes: dict, config: BCConfig,
-                val_fraction: float, dagger: DAggerConfig, spec: PolicyEnvSpec, work_dir: Path, metrics,
-                on_epoch_end, oracles: list | None = None) -> _SeedStage:
-    """BC at `config.seed` (its weights, batches and held-out split), then `dagger`'s chains with `oracles`
-    (None: fitted here on this seed's training demos); every training resumes from its own state file in
-    `work_dir` under a run key of its inputs."""
-    def build():
-        return build_policy(episodes, data.reply, step_embeddings, sizes, seed=config.seed)
-
-    policy = build()
-    train_eps, val_eps = split_episodes(episodes, val_fraction, config.seed)
-    S, W = policy.config.max_plan_steps, policy.config.window
-    train = to_samples(train_eps, W, S)
-    val = to_samples(val_eps, W, S) if val_eps else train.take(slice(0, 0))
-    inputs = _bc_inputs(data, policy.config.to_dict(), val_fraction)
-    key = run_key(config, *inputs)   # BC's training: no DAgger field changes it
+def _train_seed(setup: _SeedSetup, config: BCConfig, dagger: DAggerConfig, oracles: list, spec: PolicyEnvSpec,
+                work_dir: Path, metrics, on_epoch_end) -> _SeedStage:
+    """BC at `config.seed`, then `dagger`'s chains with `oracles` (none: BC alone); every training resumes from
+    its own state file in `work_dir` under a run key of its inputs."""
     work_dir.mkdir(parents=True, exist_ok=True)
-    if oracles is None:
-        oracles = fit_oracles(data, train_eps, strokes, dagger)
+    n_train, n_val = len(setup.train), len(setup.val)
     if not oracles:
-        result = train_bc(policy, train, val, config, work_dir / STATE_FILE, key, metrics=metrics,
-                          on_epoch_end=on_epoch_end)
-        return _SeedStage([policy], [Candidate(0)], result, len(train), len(val))
-    chain_keys = {cap: run_key(config, *inputs, json.dumps(dagger.chain_fields(cap))) for cap in dagger.stall_factors}
-    policies, candidates, result = train_with_corrections(build, train, val, config, dagger, spec, oracles, work_dir,
-                                                          key, chain_keys, metrics=metrics, on_epoch_end=on_epoch_end)
-    return _SeedStage(policies, candidates, result, len(train), len(val))
+        result = train_bc(setup.policy, setup.train, setup.val, config, work_dir / STATE_FILE, setup.key,
+                          metrics=metrics, on_epoch_end=on_epoch_end)
+        return _SeedStage([setup.policy], [Candidate(0)], result, n_train, n_val)
+    chain_keys = {cap: run_key(config, *setup.inputs, json.dumps(dagger.chain_fields(cap)))
+                  for cap in dagger.stall_factors}
+    policies, candidates, result = train_with_corrections(setup.build, setup.train, setup.val, config, dagger, spec,
+                                                          oracles, work_dir, setup.key, chain_keys, metrics=metrics,
+                                                          on_epoch_end=on_epoch_end)
+    return _SeedStage(policies, candidates, result, n_train, n_val)
 
 
 def fit_oracles(data: TaskData, train_eps: list, strokes: dict, dagger: DAggerConfig) -> list[KeyposeOracle]:
@@ -202,46 +213,45 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     sizes = {**sizes, "push_hands": push_hands}
     episodes, strokes = load_demos(data, push_hands)
     step_embeddings = embed_plan(data.reply, data.objects, embedder)
-    config_dict = build_policy(episodes, data.reply, step_embeddings, sizes, seed=config.seed).config.to_dict()
-    train_eps, val_eps = split_episodes(episodes, val_fraction, config.seed)
-    spec = data.env_spec(config_dict["max_plan_steps"], push_hands)   # the rollouts, validations and check run it
-    params = {**asdict(config), **{f"tca.{k}": v for k, v in config_dict.items()},
+    first = _SeedSetup.make(data, episodes, step_embeddings, sizes, config, val_fraction)
+    policy_config = first.policy.config
+    spec = data.env_spec(policy_config.max_plan_steps, push_hands)   # the rollouts, validations and check run it
+    params = {**asdict(config), **{f"tca.{k}": v for k, v in policy_config.to_dict().items()},
               **({f"dagger.{k}": v for k, v in asdict(dagger).items()} if dagger.rounds else {}),
               **({"extra_seeds": list(extra_seeds)} if extra_seeds else {}),
-              "val_fraction": val_fraction, "train_episodes": len(train_eps), "val_episodes": len(val_eps),
-              "horizon": data.horizon}
-    oracles = fit_oracles(data, train_eps, strokes, dagger)
+              "val_fraction": val_fraction, "train_episodes": len(first.train_eps),
+              "val_episodes": len(episodes) - len(first.train_eps), "horizon": data.horizon}
+    oracles = fit_oracles(data, first.train_eps, strokes, dagger)
     # changed DAgger fields or a changed oracle retrain the DAgger rounds (`train_with_corrections`): a new MLflow run
-    key = run_key(config, *_bc_inputs(data, config_dict, val_fraction))
     identities = "|".join(o.identity for o in oracles)
-    mlflow_key = f"{key}/{json.dumps(dagger.training_fields())}/{identities}" if oracles else key
+    mlflow_key = f"{first.key}/{json.dumps(dagger.training_fields())}/{identities}" if oracles else first.key
     mlflow_key += f"/seeds{list(extra_seeds)}" if extra_seeds else ""
     work_dir.mkdir(parents=True, exist_ok=True)
     with tracker.run(f"{run_name}/{data.partition}", tags, params, _mlflow_run_id(work_dir, mlflow_key)) as run:
         (work_dir / MLFLOW_RUN_FILE).write_text(f"{mlflow_key} {run.run_id}")
-        stage = _train_seed(data, episodes, strokes, step_embeddings, sizes, config, val_fraction, dagger, spec,
-                            work_dir, run, on_epoch_end, oracles)
-        stages, policies, candidates = [stage], list(stage.policies), list(stage.candidates)
+        stage = _train_seed(first, config, dagger, oracles, spec, work_dir, run, on_epoch_end)
+        policies, candidates = list(stage.policies), list(stage.candidates)
+        owners = [stage] * len(policies)   # the seed's stage each policy comes from (its sample counts)
         chosen, val_scores = select_round(policies, spec, dagger, evaluation.cache_dir) if oracles else (0, [])
         history, resumed = list(stage.result.history), stage.result.resumed_from_epoch
         for seed in extra_seeds:   # the kept candidate's chain again, from scratch, at each further seed
-            redo, offset = candidates[chosen].chain_only(dagger), len(history)
+            redo, offset, seeded = candidates[chosen].chain_only(dagger), len(history), replace(config, seed=seed)
             log.info("BC stage %s: %s again at seed %d", data.partition, candidates[chosen].name, seed)
-            stage = _train_seed(data, episodes, strokes, step_embeddings, sizes, replace(config, seed=seed),
-                                val_fraction, redo, spec, work_dir / f"seed{seed}",
-                                lambda row, epoch, o=offset: run(row, o + epoch),
+            setup = _SeedSetup.make(data, episodes, step_embeddings, sizes, seeded, val_fraction)
+            stage = _train_seed(setup, seeded, redo, fit_oracles(data, setup.train_eps, strokes, redo), spec,
+                                work_dir / f"seed{seed}", lambda row, epoch, o=offset: run(row, o + epoch),
                                 None if on_epoch_end is None else (lambda e, o=offset: on_epoch_end(o + e)))
-            stages.append(stage)
             policies += stage.policies
+            owners += [stage] * len(stage.policies)
             candidates += [replace(c, seed=seed) for c in stage.candidates]
             history += [{**row, "epoch": offset + row["epoch"], "stage_seed": seed} for row in stage.result.history]
-            resumed = max(resumed, offset + stage.result.resumed_from_epoch if stage.result.resumed_from_epoch else 0)
-        if extra_seeds:
-            chosen, val_scores = select_round(policies, spec, dagger, evaluation.cache_dir)
+            if stage.result.resumed_from_epoch:
+                resumed = offset + stage.result.resumed_from_epoch
+        if extra_seeds:   # only the new policies run the validation: seed 0's scores stand
+            chosen, val_scores = select_round(policies, spec, dagger, evaluation.cache_dir, scored=val_scores)
         for i, score in enumerate(val_scores):   # step: the candidate's index (BC 0, then each chain's rounds)
             run({"dagger/val_average_pa_success": score}, i)
-        policy, result = policies[chosen], BCResult(history, resumed)
-        kept_stage = next(st for st in stages if any(p is policy for p in st.policies))
+        policy, result, kept_stage = policies[chosen], BCResult(history, resumed), owners[chosen]
         ev = evaluation.run(policy, spec)
         summary = {"method": "bc", "partition": data.partition, "final": result.final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "train_samples": kept_stage.train_samples,
