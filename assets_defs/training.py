@@ -81,6 +81,9 @@ class BCCheckpointConfig(_TrainingConfig):
     push_hands: bool = Field(default=False, description="the VA frame holds the hand of each arm that pushes while "
                              "it pushes (a push is a path the objects do not show; elsewhere the hand teaches "
                              "\"target = here\")")
+    hide_pushed: bool = Field(default=False, description="the VA frame hides the poses of what a free push moves "
+                              "(the drawer and the items in it, the tray and its fruit) while it pushes: the push "
+                              "follows the demos' path in time instead of chasing the drawer it moves")
     dagger_rounds: int = Field(default=0, ge=0, description="rounds of keypose-oracle corrections after BC "
                                "(DAgger: the policy drives new scenes, lifts, moves, tilts and releases are "
                                "labelled with the demos' rest pose for the step, pushes with their mean trajectory; "
@@ -159,7 +162,8 @@ def bc_settings(config: BCCheckpointConfig, **sizes):
     bc = BCConfig(epochs=config.epochs, batch_size=config.batch_size, lr=config.lr, obs_noise=config.obs_noise,
                   ema_decay=config.ema_decay, seed=config.seed, device=config.device, threads=config.threads)
     return bc, {"window": config.window, "d_model": config.d_model, "n_heads": config.n_heads,
-                "lh_layers": config.lh_layers, "push_hands": config.push_hands, **sizes}
+                "lh_layers": config.lh_layers, "push_hands": config.push_hands,
+                "hide_pushed": config.hide_pushed, **sizes}
 
 
 def dagger_settings(config: BCCheckpointConfig):

@@ -34,7 +34,7 @@ def _log(msg: str) -> None:
 
 def _policy_and_spec(output_root: str):
     from maptca.planner.schema import PlannerReply
-    from maptca.policy.runtime import PolicyEnvSpec
+    from maptca.policy.runtime import PolicyEnvSpec, va_options
     from maptca.sim.tasks import variant
     from maptca.train.checkpoint import load_policy
 
@@ -68,7 +68,7 @@ def _policy_and_spec(output_root: str):
         policy = build_policy(episodes, reply, embed_plan(reply, objects, Embedder()), SIZES)
         meta, source = {"horizon": horizon}, "untrained (default sizes)"
     spec = PolicyEnvSpec(task, tuple(objects), reply.model_dump_json(), int(meta["horizon"]),
-                         policy.config.max_plan_steps, push_hands=policy.config.push_hands)
+                         policy.config.max_plan_steps, **va_options(policy.config))
     return policy, spec, source
 
 

@@ -118,12 +118,16 @@ def test_config_without_context_needs_no_demo_tokens_and_round_trips():
     assert TCAConfig(**c.to_dict()) == c
 
 
-def test_push_hands_round_trips_and_is_left_out_of_the_dict_at_its_default():
-    """Older checkpoints and run keys have no push_hands: at False the dict is theirs, and it loads as False."""
+def test_the_later_va_options_round_trip_and_are_left_out_of_the_dict_at_their_defaults():
+    """Older checkpoints and run keys have no push_hands or hide_pushed: at False the dict is theirs, and it loads
+    as False."""
     c = TCAConfig(**SIZES)
     assert "push_hands" not in c.to_dict() and TCAConfig(**c.to_dict()) == c and not c.push_hands
     on = TCAConfig(**SIZES, push_hands=True)
     assert on.to_dict()["push_hands"] is True and TCAConfig(**on.to_dict()) == on
+    assert "hide_pushed" not in c.to_dict() and not c.hide_pushed
+    hiding = TCAConfig(**SIZES, hide_pushed=True)
+    assert hiding.to_dict()["hide_pushed"] is True and TCAConfig(**hiding.to_dict()) == hiding
 
 
 # --- the loss terms against hand-computed numbers ---------------------------------------------------------------

@@ -188,6 +188,61 @@ def test_the_policy_env_shows_the_pushing_hand_once_its_push_is_the_arms_step():
         plain.close()
 
 
+def test_the_va_frame_hides_what_a_free_push_moves_only_while_it_pushes():
+    """With hidden bodies, the poses of the pushed body and of what the plan released into it are the origin and
+    the identity quaternion while the push row is active; the other bodies, and every body before the push, are
+    as measured. lh3's cup push is not free (the arm holds the cup): nothing to hide there."""
+    from maptca.policy.features import VAFeatures, pushed_bodies
+    from maptca.sim.plans import reference_plan
+
+    plan = reference_plan("lh2")
+    push = next(i for i, s in enumerate(plan) if s.pa == "push")
+    assert pushed_bodies(plan, ("obj_a", "obj_b", "drawer")) == {push: [0, 1, 2]}
+    assert pushed_bodies(plan, ("drawer", "obj_b")) == {push: [0, 1]}   # only the bodies the VA observes
+    assert pushed_bodies(reference_plan("lh4"), ("obj_a", "obj_b", "tray")) == {8: [0, 1, 2]}
+    assert pushed_bodies(reference_plan("lh3"), ("cup", "kettle")) == {}
+    va, plain = VAFeatures("lh2", 3, 100, hidden={push: [0, 2]}), VAFeatures("lh2", 3, 100)
+    assert va.dim == plain.dim
+    pose, clock, state = np.arange(21, dtype=float) + 1.0, np.zeros(2), np.zeros(88)
+    progress = np.zeros((len(plan), 3))
+    progress[push - 1, 1] = 1.0              # the release before the push: nothing hidden
+    np.testing.assert_array_equal(va.frame(state, pose, 5, clock, progress), plain.frame(state, pose, 5, clock))
+    progress[push - 1, 1], progress[push, 1] = 0.0, 1.0
+    f, seen = va.frame(state, pose, 5, clock, progress), plain.frame(state, pose, 5, clock)
+    hidden = np.array([0, 0, 0, 1, 0, 0, 0], float)
+    np.testing.assert_array_equal(f[0:7], hidden)
+    np.testing.assert_array_equal(f[14:21], hidden)
+    np.testing.assert_array_equal(f[7:14], pose[7:14])          # the body the push does not move
+    np.testing.assert_array_equal(f[21:], seen[21:])            # the time and the clocks
+    np.testing.assert_array_equal(pose, np.arange(21) + 1.0)    # the caller's array is not written
+    with pytest.raises(ValueError, match="progress is required with hidden bodies"):
+        va.frame(state, pose, 5, clock)
+    with pytest.raises(ValueError, match="hidden bodies must be in"):
+        VAFeatures("lh2", 3, 100, hidden={push: [3]})
+
+
+def test_the_policy_env_hides_the_drawer_once_its_push_is_the_arms_step():
+    """lh2's policy env with hide_pushed: the drawer's and the items' poses as simulated until the push is the
+    right arm's step, then hidden; the frame's size is the plain env's."""
+    from maptca.baselines.handwritten import hand_written_reply
+    from maptca.policy.runtime import PolicyEnv, PolicyEnvSpec
+
+    spec = PolicyEnvSpec("lh2", (), hand_written_reply("lh2").model_dump_json(), 100, 16)
+    plain, env = PolicyEnv(spec), PolicyEnv(dataclasses.replace(spec, hide_pushed=True))
+    try:
+        obs, _ = env.reset(seed=1)
+        poses = env.env._obs()["environment_state"]
+        assert obs["va"].shape == plain.observation_space["va"].shape
+        np.testing.assert_allclose(obs["va"][:len(poses)], poses, atol=1e-6)
+        push = next(s.key for s in env.env.plan if s.pa == "push")
+        env.env.pa_done.update({k: True for k in env.env.pa_done if k != push})
+        obs = env._observe(env.env._obs())
+        np.testing.assert_array_equal(obs["va"][:len(poses)], np.tile([0, 0, 0, 1, 0, 0, 0], len(poses) // 7))
+    finally:
+        env.close()
+        plain.close()
+
+
 # --- BC ---------------------------------------------------------------------------------------------------------
 def test_build_policy_draws_the_same_initial_weights_from_the_same_seed_and_leaves_the_global_generator(lh1):
     emb = embed_plan(lh1.data.reply, lh1.data.objects, lh1.embedder)

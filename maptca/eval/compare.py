@@ -16,7 +16,7 @@ import numpy as np
 from maptca.eval.report import method_report
 from maptca.eval.rollout import EpisodeTrace, EvalResult, evaluate_policy, trace_episodes
 from maptca.planner.schema import PlannerReply
-from maptca.policy.runtime import PolicyEnvSpec
+from maptca.policy.runtime import PolicyEnvSpec, va_options
 from maptca.train.checkpoint import load_policy
 
 
@@ -55,7 +55,7 @@ def evaluate_method(ckpt: MethodCheckpoint, policy, meta: dict, partition: str, 
     (failures first)."""
     spec = PolicyEnvSpec(task, tuple(objects), ckpt.reply.model_dump_json(), int(meta["horizon"]),
                          policy.config.max_plan_steps, trained_objects=tuple(meta.get("objects") or ()),
-                         push_hands=policy.config.push_hands)
+                         **va_options(policy.config))
     result = evaluate_policy(policy, spec, seeds, num_envs=num_envs, num_workers=num_workers, progress=progress,
                              cache_dir=cache_dir)
     report = {**method_report(result.plan_keys, result.done, partition), "method": ckpt.method,

@@ -26,6 +26,7 @@ class TCAConfig:
             (the DA-MAT baseline's ablation).
         push_hands: the VA frame holds the hand of each arm that pushes while it pushes
             (`maptca.policy.features.VAFeatures`); its env and its demos are featurised to match.
+        hide_pushed: the VA frame hides the poses of what a free push moves while it pushes (`pushed_bodies`).
     """
 
     va_dim: int
@@ -45,6 +46,7 @@ class TCAConfig:
     init_log_std: float = -1.0
     use_context: bool = True
     push_hands: bool = False
+    hide_pushed: bool = False
 
     def __post_init__(self):
         positive = ("va_dim", "action_dim", "plan_token_dim", "progress_dim", "max_plan_steps", "demo_tokens",
@@ -67,6 +69,7 @@ class TCAConfig:
 
     def to_dict(self) -> dict:
         out = asdict(self)
-        if not self.push_hands:   # added later: left out at its default, so that older run keys and files still hold
-            del out["push_hands"]
+        for name in ("push_hands", "hide_pushed"):   # added later: left out at their defaults, so that older run
+            if not out[name]:                         # keys and files still hold
+                del out[name]
         return out

@@ -17,7 +17,7 @@ loss) and from the live env (online, for DA-PPO and evaluation):
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -90,13 +90,19 @@ class VAFeatures:
     """VA frame features of one scene (task and its observed bodies)."""
 
     def __init__(self, task: str, n_bodies: int, horizon: int, robot_state: bool = False,
-                 unoriented: Sequence[int] = (), push_rows: Sequence[Sequence[int]] | None = None):
+                 unoriented: Sequence[int] = (), push_rows: Sequence[Sequence[int]] | None = None,
+                 hidden: Mapping[int, Sequence[int]] | None = None):
         """`unoriented`: indices of the bodies whose orientation is left out (`unoriented_bodies`).
         `push_rows`: per arm (`ARMS` order), the plan rows of its free pushes (`push_rows`); given, the frame ends with
         each arm's grasp-site position (6,) while one of them is active, zeros otherwise. Why: a push is a path
         through phases the objects do not show (over the handle, down behind it, through it); without its hand
         the policy can tell them apart only by the clock, and it pushes half-way and drags the drawer back (README).
-        Only while pushing, as the hand elsewhere teaches "target = here" (`robot_state`)."""
+        Only while pushing, as the hand elsewhere teaches "target = here" (`robot_state`).
+        `hidden`: plan row -> bodies (indices) whose poses the frame hides (the origin and the identity quaternion)
+        while that row is active: a free push's `pushed_bodies`. Why: the demos' push targets run a centimetre
+        ahead of the drawer they drive, so a policy that sees the drawer learns "target = drawer + a little", and
+        its target follows the drawer back and forth (a closed loop that leaves it half open, docs/experiments.md);
+        hidden, the push is the demos' path in time, which closed the drawer from the policy's own states."""
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1 step; got {horizon}")
         if any(not 0 <= b < n_bodies for b in unoriented):
@@ -110,6 +116,9 @@ class VAFeatures:
         if push_rows is not None and len(push_rows) != len(ARMS):
             raise ValueError(f"push_rows must hold one list of plan rows per arm ({len(ARMS)}); got {push_rows!r}")
         self.push_rows = None if push_rows is None else [frozenset(r) for r in push_rows]
+        self.hidden = {int(i): sorted(set(b)) for i, b in (hidden or {}).items() if len(b)}
+        if any(not 0 <= b < n_bodies for bs in self.hidden.values() for b in bs):
+            raise ValueError(f"hidden bodies must be in [0, {n_bodies}); got {dict(hidden)!r}")
         if robot_state or push_rows is not None:
             model = compile_scene(task)
             self.fk = {arm: ArmIK(model, arm) for arm in ARMS}
@@ -127,9 +136,17 @@ class VAFeatures:
     def frame(self, state: np.ndarray, env_state: np.ndarray, t: int, clock: np.ndarray,
               progress: np.ndarray | None = None) -> np.ndarray:
         """(F,) from state (88,) = qpos, qvel of the robot, env_state (7 n,) = body poses, step t, the phase
-        clock (2,) and, with `push_rows`, the plan progress (S, 3) that says which step each arm is on."""
+        clock (2,) and, with `push_rows` or `hidden`, the plan progress (S, 3) that says which step each arm is on."""
         if self._any_fixed:
             env_state = np.where(self._fixed, self._fixed_value, env_state)
+        if self.hidden:
+            if progress is None:
+                raise ValueError("VAFeatures.frame: progress is required with hidden bodies")
+            hide = [b for i, bs in self.hidden.items() if progress[i, 1] > 0.5 for b in bs]
+            if hide:
+                env_state = np.array(env_state, np.float64).reshape(self.n_bodies, 7)
+                env_state[hide] = self._fixed_value[:7]
+                env_state = env_state.reshape(-1)
         parts = [env_state, [t / self.horizon], clock]
         if self.robot_state:
             hands, rel = [], []
@@ -172,6 +189,20 @@ def pushing_hand(frame: np.ndarray, arm: int) -> np.ndarray:
 def push_rows(steps: Sequence) -> list[list[int]]:
     """Per arm (`ARMS` order), the plan rows of its free pushes (`free_push`; `steps`: the env's `PAStep`s)."""
     return [[i for i, s in enumerate(steps) if s.arm == arm and free_push(steps, i)] for arm in ARMS]
+
+
+def pushed_bodies(steps: Sequence, bodies: Sequence[str]) -> dict[int, list[int]]:
+    """Per free push of the plan (row; `steps`: the env's `PAStep`s), the indices into `bodies` (the VA's body
+    names) of what moves with it: the pushed body and every body the plan released into or onto it (the drawer
+    and the items in it, the tray and its fruit)."""
+    index = {b: k for k, b in enumerate(bodies)}
+    out = {}
+    for i, s in enumerate(steps):
+        if not free_push(steps, i):
+            continue
+        riding = {p.body for p in steps[:i] if p.pa == "release" and p.target == s.body}
+        out[i] = sorted(index[b] for b in riding | {s.body} if b in index)
+    return out
 
 
 def step_language(reply: PlannerReply, objects: Sequence[str]) -> list[str]:

@@ -20,7 +20,8 @@ import numpy as np
 from maptca.planner.reward import RewardLLM, to_pa_steps
 from maptca.policy.action import ACTION_DIM, command_from_action
 from maptca.planner.schema import PlannerReply
-from maptca.policy.features import PhaseClock, VAFeatures, pad_progress, push_rows, unoriented_bodies
+from maptca.policy.features import (PhaseClock, VAFeatures, pad_progress, push_rows, pushed_bodies,
+                                    unoriented_bodies)
 from maptca.sim.env import BimanualEnv, EnvConfig
 from maptca.sim.robot import ARMS
 from maptca.sim.tasks import TASKS
@@ -38,6 +39,7 @@ class PolicyEnvSpec:
         max_plan_steps: plan progress rows (padded).
         robot_state: the VA frame includes the robot's joints and hand poses (`VAFeatures`).
         push_hands: the VA frame includes each arm's hand position while it is on a push (`VAFeatures`).
+        hide_pushed: the VA frame hides what a free push moves while it pushes (`pushed_bodies`).
         trained_objects: the objects of the scene the policy was trained on, which decide whose orientation its
             VA frame leaves out (`unoriented_bodies`); () = `objects`. A seen task's policy evaluated on unseen
             objects reads the frame it was trained on: lh1's policy, trained on spheres, sees no orientation
@@ -51,6 +53,7 @@ class PolicyEnvSpec:
     max_plan_steps: int
     robot_state: bool = False
     push_hands: bool = False
+    hide_pushed: bool = False
     trained_objects: tuple[str, ...] = ()
 
     def __post_init__(self):
@@ -66,6 +69,11 @@ class PolicyEnvSpec:
 
     def __call__(self) -> "PolicyEnv":   # a zero-argument env factory for VectorEnv
         return PolicyEnv(self)
+
+
+def va_options(config) -> dict:
+    """The VA options a policy was trained with (its `TCAConfig`), as the `PolicyEnvSpec` fields that run it."""
+    return {"push_hands": config.push_hands, "hide_pushed": config.hide_pushed}
 
 
 class PolicyEnv(gym.Env):
@@ -86,7 +94,8 @@ class PolicyEnv(gym.Env):
         bodies = self.env.h.task_bodies
         self.va = VAFeatures(spec.task, len(bodies), spec.horizon, spec.robot_state,
                              unoriented_bodies(bodies, spec.resolved().trained_objects),
-                             push_rows(self.env.plan) if spec.push_hands else None)
+                             push_rows(self.env.plan) if spec.push_hands else None,
+                             pushed_bodies(self.env.plan, bodies) if spec.hide_pushed else None)
         self.clock = PhaseClock([s.arm for s in self.env.plan])
         self.observation_space = gym.spaces.Dict({
             "va": gym.spaces.Box(-np.inf, np.inf, (self.va.dim,), np.float32),

@@ -21,7 +21,7 @@ from maptca.planner.lh_demo_io import LH_META
 from maptca.planner.reward import to_pa_steps
 from maptca.planner.schema import PlannerReply
 from maptca.policy.features import push_rows
-from maptca.policy.runtime import PolicyEnvSpec
+from maptca.policy.runtime import PolicyEnvSpec, va_options
 from maptca.tracking import Tracker
 from maptca.train.bc import BCConfig, BCResult, run_key, train_bc
 from maptca.train.build import build_policy, embed_plan
@@ -65,16 +65,18 @@ class TaskData:
         """The VA's body names, in order (`body_names`: opens the LH_demo dataset, so read once)."""
         return body_names(self.lh_demo_root)
 
-    def env_spec(self, max_plan_steps: int, push_hands: bool = False) -> PolicyEnvSpec:
+    def env_spec(self, max_plan_steps: int, push_hands: bool = False, hide_pushed: bool = False) -> PolicyEnvSpec:
         return PolicyEnvSpec(self.task, self.objects, self.reply.model_dump_json(), self.horizon, max_plan_steps,
-                             push_hands=push_hands)
+                             push_hands=push_hands, hide_pushed=hide_pushed)
 
 
-def load_demos(data: TaskData, push_hands: bool) -> tuple[list, dict]:
-    """The partition's LH_demo episodes and, with `push_hands`, each free push's `PushStroke` (by plan step),
-    fitted on the demos, whose push frames are then relabelled with it (`relabel_pushes`). Both stages read the
-    demos through this, so DA-PPO's demonstration loss sees the labels BC learnt."""
-    episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, data.pa_steps, push_hands=push_hands)
+def load_demos(data: TaskData, push_hands: bool, hide_pushed: bool = False) -> tuple[list, dict]:
+    """The partition's LH_demo episodes (`hide_pushed`: their VA frames hide what a free push moves) and, with
+    `push_hands`, each free push's `PushStroke` (by plan step), fitted on the demos, whose push frames are then
+    relabelled with it (`relabel_pushes`). Both stages read the demos through this, so DA-PPO's demonstration loss
+    sees the labels BC learnt."""
+    episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, data.pa_steps, push_hands=push_hands,
+                            hide_pushed=hide_pushed)
     if not push_hands:
         return episodes, {}
     strokes = fit_strokes(episodes, data.pa_steps, data.bodies)
@@ -208,14 +210,17 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     if config.seed in extra_seeds or len(set(extra_seeds)) < len(extra_seeds):
         raise ValueError(f"extra_seeds must be distinct and differ from the stage's seed {config.seed}; "
                          f"got {list(extra_seeds)!r}")
-    # only a plan with a free push has hands to show (`push_rows`): the others' policies, and their run keys, stay
-    push_hands = bool(sizes.get("push_hands")) and any(push_rows(data.pa_steps))
-    sizes = {**sizes, "push_hands": push_hands}
-    episodes, strokes = load_demos(data, push_hands)
+    # only a plan with a free push has hands to show or bodies to hide (`push_rows`): the others' policies, and
+    # their run keys, stay
+    free = any(push_rows(data.pa_steps))
+    push_hands, hide_pushed = (free and bool(sizes.get(k)) for k in ("push_hands", "hide_pushed"))
+    sizes = {**sizes, "push_hands": push_hands, "hide_pushed": hide_pushed}
+    episodes, strokes = load_demos(data, push_hands, hide_pushed)
     step_embeddings = embed_plan(data.reply, data.objects, embedder)
     first = _SeedSetup.make(data, episodes, step_embeddings, sizes, config, val_fraction)
     policy_config = first.policy.config
-    spec = data.env_spec(policy_config.max_plan_steps, push_hands)   # the rollouts, validations and check run it
+    # the rollouts, validations and check run it
+    spec = data.env_spec(policy_config.max_plan_steps, **va_options(policy_config))
     params = {**asdict(config), **{f"tca.{k}": v for k, v in policy_config.to_dict().items()},
               **({f"dagger.{k}": v for k, v in asdict(dagger).items()} if dagger.rounds else {}),
               **({"extra_seeds": list(extra_seeds)} if extra_seeds else {}),
@@ -291,13 +296,13 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
     if meta.get("horizon") != data.horizon:
         raise ValueError(f"the BC policy in {bc_dir} was trained for horizon {meta.get('horizon')}, this run uses "
                          f"{data.horizon}: rematerialize bc_checkpoint")
-    episodes, _ = load_demos(data, policy.config.push_hands)
+    episodes, _ = load_demos(data, policy.config.push_hands, policy.config.hide_pushed)
     S, W = policy.config.max_plan_steps, policy.config.window
     demos = to_samples(episodes, W, S)
     bc_bytes = (bc_dir / POLICY_FILE).read_bytes()
     key = hashlib.sha256(json.dumps([asdict(config), data.fingerprint]).encode() + bc_bytes).hexdigest()[:16]
     work_dir.mkdir(parents=True, exist_ok=True)
-    spec = data.env_spec(S, policy.config.push_hands)
+    spec = data.env_spec(S, **va_options(policy.config))
     params = {**asdict(config), "horizon": data.horizon, "demo_samples": len(demos),
               "bc_checkpoint": str(bc_dir / POLICY_FILE)}
     with tracker.run(f"{run_name}/{data.partition}", tags, params, _mlflow_run_id(work_dir, key)) as run:
