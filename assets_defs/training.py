@@ -82,8 +82,9 @@ class BCCheckpointConfig(_TrainingConfig):
                              "it pushes (a push is a path the objects do not show; elsewhere the hand teaches "
                              "\"target = here\")")
     hide_pushed: bool = Field(default=False, description="the VA frame hides the poses of what a free push moves "
-                              "(the drawer and the items in it, the tray and its fruit) while it pushes: the push "
-                              "follows the demos' path in time instead of chasing the drawer it moves")
+                              "(the drawer and the items in it, the tray and its fruit) while it pushes, and the "
+                              "demos' push frames are labelled with one demo's path: the push follows a path in "
+                              "time instead of chasing the drawer it moves")
     dagger_rounds: int = Field(default=0, ge=0, description="rounds of keypose-oracle corrections after BC "
                                "(DAgger: the policy drives new scenes, lifts, moves, tilts and releases are "
                                "labelled with the demos' rest pose for the step, pushes with their mean trajectory; "

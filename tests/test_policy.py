@@ -386,3 +386,44 @@ def test_relabel_goals_aims_release_frames_at_the_bottom_pause_then_at_the_next_
     np.testing.assert_array_equal(out[:, PER_ARM - 1], action[:, PER_ARM - 1])   # closure kept
     np.testing.assert_array_equal(out[:, PER_ARM:], action[:, PER_ARM:])        # a hold keeps its path
     np.testing.assert_array_equal(relabel_goals(action, progress, steps, pause_pas=()), action)
+
+
+def test_align_pushes_labels_every_demos_push_with_the_medoid_path_at_the_same_time_into_the_step():
+    """Three demos push at different times and paces: after alignment each push frame holds the middle demo's
+    path (the one nearest the others) at its time into the step, its last frame held; the other arm, the other
+    frames and the input episodes are untouched; a demo without the push is refused."""
+    from types import SimpleNamespace
+
+    from maptca.sim.robot import ARMS
+    from maptca.train.demos import DemoEpisode, align_pushes
+
+    steps = [SimpleNamespace(arm="right", pa="release", key="right/release/obj_b"),
+             SimpleNamespace(arm="right", pa="push", key="right/push/drawer")]
+    right = ARMS.index("right")
+    cols = slice(right * PER_ARM, (right + 1) * PER_ARM)
+
+    def demo(start: int, length: int, scale: float, T: int = 12) -> DemoEpisode:
+        progress = np.zeros((T, 2, 3))
+        progress[:start, 0, 1] = 1.0
+        progress[start:start + length, 1, 1] = 1.0
+        action = np.zeros((T, ACTION_DIM), np.float32)
+        action[:, :] = 7.0                                            # the left arm and the release frames
+        action[start:start + length, cols] = scale * np.arange(1, length + 1, dtype=np.float32)[:, None]
+        return DemoEpisode(va=np.zeros((T, 3)), progress=progress, r_now=np.zeros(T), action=action)
+
+    demos = [demo(2, 4, 1.0), demo(3, 5, 1.1), demo(4, 6, 3.0)]   # the second lies between the other two
+    before = [d.action.copy() for d in demos]
+    out = align_pushes(demos, steps, [1])
+    medoid = 1.1 * np.arange(1, 6, dtype=np.float32)
+    for d, o, (start, length) in zip(demos, out, [(2, 4), (3, 5), (4, 6)]):
+        expected = medoid[np.minimum(np.arange(length), 4)]        # the sixth frame holds the path's last
+        np.testing.assert_allclose(o.action[start:start + length, cols], expected[:, None] * np.ones(PER_ARM))
+        rest = np.ones(len(d.action), bool)
+        rest[start:start + length] = False
+        np.testing.assert_array_equal(o.action[rest], d.action[rest])
+        np.testing.assert_array_equal(o.action[:, :right * PER_ARM], d.action[:, :right * PER_ARM])
+    for d, b in zip(demos, before):
+        np.testing.assert_array_equal(d.action, b)
+    lacking = demo(2, 0, 1.0)
+    with pytest.raises(ValueError, match="plan step 1 .right/push/drawer. is not active in every demo"):
+        align_pushes([demos[0], lacking], steps, [1])

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from itertools import groupby
 from pathlib import Path
 
@@ -119,6 +119,32 @@ def relabel_goals(action: np.ndarray, progress: np.ndarray, steps: Sequence, goa
             elif pa in pause_pas:
                 out[start:end, pose] = action[start + _release_keyframes(pos[start:end]), pose]
             start = end
+    return out
+
+
+def align_pushes(episodes: Sequence[DemoEpisode], steps: Sequence, rows: Sequence[int]) -> list[DemoEpisode]:
+    """The episodes with the frames of each push in `rows` (plan rows; `steps`: the plan's steps) labelled with one
+    demo's path of that push, at the same time into the step (its last frame held past its end): the medoid's, the
+    demo whose path (pose and closure) lies nearest the others'. Why: a policy that does not see what it pushes
+    (`hide_pushed`) can time the push only by its clock, and the demos reach the turn of their path 10-20 steps
+    apart, so the clone of their mixture regresses to the mean path and cuts its corner: on lh2 its fist withdrew
+    to 11 cm where the demos' went to 0, came down inside the open drawer, and wedged it 5 cm short of closed."""
+    out = [replace(e, action=e.action.copy()) for e in episodes]
+    arm_of = arm_rows([s.arm for s in steps])
+    for i in rows:
+        k = ARMS.index(steps[i].arm)
+        cols = slice(k * PER_ARM, (k + 1) * PER_ARM)
+        frames = [np.array([t for t, p in enumerate(e.progress) if active_row(p, arm_of[steps[i].arm]) == i])
+                  for e in episodes]
+        if any(len(f) == 0 for f in frames):
+            raise ValueError(f"align_pushes: plan step {i} ({steps[i].key}) is not active in every demo")
+        L = max(len(f) for f in frames)
+        paths = np.stack([e.action[np.concatenate([f, np.repeat(f[-1:], L - len(f))]), cols]
+                          for e, f in zip(episodes, frames)])   # (N, L, PER_ARM)
+        spread = np.linalg.norm(paths[:, None] - paths[None], axis=-1).mean(axis=-1).sum(axis=1)
+        ref = paths[int(np.argmin(spread))]
+        for e, f in zip(out, frames):
+            e.action[f, cols] = ref[np.minimum(np.arange(len(f)), L - 1)]
     return out
 
 

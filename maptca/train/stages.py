@@ -29,7 +29,7 @@ from maptca.train.checkpoint import load_policy, save_policy
 from maptca.train.dagger import (Candidate, DAggerConfig, KeyposeOracle, fit_strokes, relabel_pushes, select_round,
                                  train_with_corrections)
 from maptca.train.dappo import DAPPOConfig, train_dappo
-from maptca.train.demos import body_names, load_lh_demo, split_episodes, to_samples
+from maptca.train.demos import align_pushes, body_names, load_lh_demo, split_episodes, to_samples
 from maptca.viz.plots import plot_curves
 
 log = logging.getLogger(__name__)
@@ -71,12 +71,15 @@ class TaskData:
 
 
 def load_demos(data: TaskData, push_hands: bool, hide_pushed: bool = False) -> tuple[list, dict]:
-    """The partition's LH_demo episodes (`hide_pushed`: their VA frames hide what a free push moves) and, with
+    """The partition's LH_demo episodes (`hide_pushed`: their VA frames hide what a free push moves, and its frames
+    are labelled with one demo's path, `align_pushes`) and, with
     `push_hands`, each free push's `PushStroke` (by plan step), fitted on the demos, whose push frames are then
     relabelled with it (`relabel_pushes`). Both stages read the demos through this, so DA-PPO's demonstration loss
     sees the labels BC learnt."""
     episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, data.pa_steps, push_hands=push_hands,
                             hide_pushed=hide_pushed)
+    if hide_pushed:   # the push is then timed by the clock alone: one path to follow (`align_pushes`)
+        episodes = align_pushes(episodes, data.pa_steps, sorted(i for rows in push_rows(data.pa_steps) for i in rows))
     if not push_hands:
         return episodes, {}
     strokes = fit_strokes(episodes, data.pa_steps, data.bodies)
