@@ -1108,6 +1108,22 @@ def test_bc_stage_without_dagger_validates_bc_at_each_extra_seed(lh1, tmp_path):
     assert summary["dagger_kept"] == summary["dagger_candidates"][int(np.argmax(summary["dagger_val_pa_success"]))]
 
 
+def test_bc_stage_shows_no_hand_and_hides_nothing_on_a_plan_without_a_free_push(lh1, tmp_path):
+    """lh1 has no push: push_hands and hide_pushed asked for change neither its policy's VA nor its run keys."""
+    from maptca.tracking import Tracker
+    from maptca.train.checkpoint import load_policy
+    from maptca.train.stages import POLICY_FILE, CheckpointEval, run_bc_stage
+
+    summary = run_bc_stage(lh1.data, {**SIZES, "push_hands": True, "hide_pushed": True},
+                           BCConfig(epochs=1, batch_size=128, threads=1), 0.5, tmp_path / "out", tmp_path / "work",
+                           Tracker(tmp_path / "mlflow", "maptca/lh1"), {}, CheckpointEval(1, 10_000, num_envs=1),
+                           lh1.embedder)
+    policy, _ = load_policy(tmp_path / "out" / POLICY_FILE)
+    assert not policy.config.push_hands and not policy.config.hide_pushed
+    assert not {"tca.push_hands", "tca.hide_pushed"} & set(summary["params"])
+    assert policy.config.va_dim == lh1.episodes[0].va.shape[1]
+
+
 @pytest.mark.parametrize("extra_seeds, val_episodes, bad", [((1,), 0, "val_episodes 0"), ((0,), 1, "[0]"),
                                                             ((2, 2), 1, "[2, 2]")])
 def test_bc_stage_rejects_extra_seeds_it_cannot_choose_among(lh1, tmp_path, extra_seeds, val_episodes, bad):
