@@ -101,8 +101,9 @@ class VAFeatures:
         `hidden`: plan row -> bodies (indices) whose poses the frame hides (the origin and the identity quaternion)
         while that row is active: a free push's `pushed_bodies`. Why: the demos' push targets run a centimetre
         ahead of the drawer they drive, so a policy that sees the drawer learns "target = drawer + a little", and
-        its target follows the drawer back and forth (a closed loop that leaves it half open, docs/experiments.md);
-        hidden, the push is the demos' path in time, which closed the drawer from the policy's own states."""
+        its target follows the drawer back and forth (a closed loop that leaves it half open); hidden, and with one
+        demo's path to follow (`align_pushes`), it closed lh2's drawer in 8 of the 15 test scenes that reached the
+        push, but both pushing tasks' averages fell (opt-in, `TCAConfig.hide_pushed`; docs/experiments.md)."""
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1 step; got {horizon}")
         if any(not 0 <= b < n_bodies for b in unoriented):
