@@ -79,7 +79,7 @@ from maptca.sim.robot import ARMS
 from maptca.sim.vector import VectorEnv
 from maptca.train.bc import BCConfig, BCResult, train_bc
 from maptca.train.checkpoint import resume_state, save_atomic
-from maptca.train.demos import DemoEpisode, Samples
+from maptca.train.demos import DemoEpisode, Samples, step_frames
 
 log = logging.getLogger(__name__)
 
@@ -280,12 +280,6 @@ class PushStroke:
                    float(act[:, PER_ARM - 1].mean()))
 
 
-def _step_frames(episode: DemoEpisode, arm_rows_: Sequence[int], step: int) -> np.ndarray:
-    """The frames of a demo episode on which plan row `step` is its arm's active step (`arm_rows_`: the arm's
-    rows)."""
-    return np.flatnonzero([active_row(p, arm_rows_) == step for p in episode.progress])
-
-
 def fit_strokes(episodes: Sequence[DemoEpisode], steps: Sequence, bodies: Sequence[str]) -> dict[int, PushStroke]:
     """Per free push of the plan (`free_push`) whose body the VA observes (`bodies`), its `PushStroke`, fitted on
     the demos' own frames of the step (before `relabel_pushes`)."""
@@ -298,7 +292,7 @@ def fit_strokes(episodes: Sequence[DemoEpisode], steps: Sequence, bodies: Sequen
         k = ARMS.index(s.arm)
         runs = []
         for e in episodes:
-            active = _step_frames(e, rows[s.arm], i)
+            active = step_frames(e, rows[s.arm], i)
             if len(active):
                 runs.append((e.va[active], e.action[active, k * PER_ARM:(k + 1) * PER_ARM]))
         if (stroke := PushStroke.fit(index[s.body], runs)) is not None:
@@ -320,7 +314,7 @@ def relabel_pushes(episodes: Sequence[DemoEpisode], steps: Sequence, strokes: di
         action = e.action.copy()
         for i, stroke in strokes.items():
             k = ARMS.index(steps[i].arm)
-            for t in _step_frames(e, rows[steps[i].arm], i):
+            for t in step_frames(e, rows[steps[i].arm], i):
                 action[t, k * PER_ARM:(k + 1) * PER_ARM] = stroke.action(e.va[t], pushing_hand(e.va[t], k))
         out.append(replace(e, action=action))
     return out
@@ -427,7 +421,7 @@ class KeyposeOracle:
             offsets, rotations, opened, runs, longest = [], [], [], [], 0.0
             ends, end_origins = [], []   # a placed step: the VA frame at its end, the target's xy in it
             for e in episodes:
-                active = _step_frames(e, rows[s.arm], i)
+                active = step_frames(e, rows[s.arm], i)
                 if not len(active):
                     continue
                 t0 = active[0]

@@ -122,6 +122,12 @@ def relabel_goals(action: np.ndarray, progress: np.ndarray, steps: Sequence, goa
     return out
 
 
+def step_frames(episode: DemoEpisode, arm_rows_: Sequence[int], step: int) -> np.ndarray:
+    """The frames of a demo episode on which plan row `step` is its arm's active step (`arm_rows_`: the arm's
+    rows)."""
+    return np.flatnonzero([active_row(p, arm_rows_) == step for p in episode.progress])
+
+
 def align_pushes(episodes: Sequence[DemoEpisode], steps: Sequence, rows: Sequence[int]) -> list[DemoEpisode]:
     """The episodes with the frames of each push in `rows` (plan rows; `steps`: the plan's steps) labelled with one
     demo's path of that push, at the same time into the step (its last frame held past its end): the medoid's, the
@@ -134,8 +140,7 @@ def align_pushes(episodes: Sequence[DemoEpisode], steps: Sequence, rows: Sequenc
     for i in rows:
         k = ARMS.index(steps[i].arm)
         cols = slice(k * PER_ARM, (k + 1) * PER_ARM)
-        frames = [np.array([t for t, p in enumerate(e.progress) if active_row(p, arm_of[steps[i].arm]) == i])
-                  for e in episodes]
+        frames = [step_frames(e, arm_of[steps[i].arm], i) for e in episodes]
         if any(len(f) == 0 for f in frames):
             raise ValueError(f"align_pushes: plan step {i} ({steps[i].key}) is not active in every demo")
         L = max(len(f) for f in frames)
