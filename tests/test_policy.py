@@ -128,6 +128,38 @@ def test_the_later_va_options_round_trip_and_are_left_out_of_the_dict_at_their_d
     assert "hide_pushed" not in c.to_dict() and not c.hide_pushed
     hiding = TCAConfig(**SIZES, hide_pushed=True)
     assert hiding.to_dict()["hide_pushed"] is True and TCAConfig(**hiding.to_dict()) == hiding
+    with pytest.raises(ValueError, match="push_hands and TCAConfig.hide_pushed cannot both be set"):
+        TCAConfig(**SIZES, push_hands=True, hide_pushed=True)
+
+
+def test_a_hidden_pose_is_left_out_of_the_demo_statistics_and_read_by_the_policy_as_their_mean():
+    """hide_pushed writes a hidden pose as NaN: the VA mean and std are those of the frames that show it, and a
+    policy with hide_pushed reads a hidden entry as that mean (its output is the one for the mean written in)."""
+    from maptca.train.demos import DemoEpisode, build_context
+
+    g = np.random.default_rng(0)
+    frames = [g.normal(size=(6, F)) for _ in range(2)]
+    frames[1][3:, :7] = np.nan            # body 0 hidden on the last 3 frames of the second demo
+    eps = [DemoEpisode(f, np.zeros((6, S_REAL, 3)), np.zeros(6), np.zeros((6, ACTION_DIM))) for f in frames]
+    ctx = build_context(eps, np.zeros((S_REAL, P)), demo_keyframes=2)
+    seen = np.concatenate([frames[0], frames[1][:3]])
+    np.testing.assert_allclose(ctx.va_mean[:7], seen[:, :7].mean(0), rtol=1e-5)
+    np.testing.assert_allclose(ctx.va_std[:7], seen[:, :7].std(0), rtol=1e-5)
+    np.testing.assert_allclose(ctx.va_mean[7:], np.concatenate(frames)[:, 7:].mean(0), rtol=1e-5)
+    assert np.isfinite(ctx.demo_static).all()
+    frames[1][:, 7] = np.nan
+    with pytest.raises(ValueError, match=r"VA features \[7\] are hidden in every frame"):
+        build_context([eps[1]], np.zeros((S_REAL, P)), demo_keyframes=2)
+
+    pol = _policy(hide_pushed=True)
+    va, progress, r_now = _inputs(2)
+    hidden, at_mean = va.clone(), va.clone()
+    hidden[0, 1:, :7] = float("nan")
+    at_mean[0, 1:, :7] = pol.va_mean[:7]
+    mean, value = pol(hidden, progress, r_now)
+    assert torch.isfinite(mean).all() and torch.isfinite(value).all()
+    torch.testing.assert_close((mean, value), pol(at_mean, progress, r_now))
+    assert not torch.allclose(mean[0], pol(va, progress, r_now)[0][0])   # the hidden entries did count
 
 
 # --- the loss terms against hand-computed numbers ---------------------------------------------------------------

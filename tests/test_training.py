@@ -189,8 +189,8 @@ def test_the_policy_env_shows_the_pushing_hand_once_its_push_is_the_arms_step():
 
 
 def test_the_va_frame_hides_what_a_free_push_moves_only_while_it_pushes():
-    """With hidden bodies, the poses of the pushed body and of what the plan released into it are the origin and
-    the identity quaternion while the push row is active; the other bodies, and every body before the push, are
+    """With hidden bodies, the poses of the pushed body and of what the plan released into it are NaN (not
+    observed) while the push row is active; the other bodies, and every body before the push, are
     as measured. lh3's cup push is not free (the arm holds the cup): nothing to hide there."""
     from maptca.policy.features import VAFeatures, pushed_bodies
     from maptca.sim.plans import reference_plan
@@ -209,9 +209,7 @@ def test_the_va_frame_hides_what_a_free_push_moves_only_while_it_pushes():
     np.testing.assert_array_equal(va.frame(state, pose, 5, clock, progress), plain.frame(state, pose, 5, clock))
     progress[push - 1, 1], progress[push, 1] = 0.0, 1.0
     f, seen = va.frame(state, pose, 5, clock, progress), plain.frame(state, pose, 5, clock)
-    hidden = np.array([0, 0, 0, 1, 0, 0, 0], float)
-    np.testing.assert_array_equal(f[0:7], hidden)
-    np.testing.assert_array_equal(f[14:21], hidden)
+    assert np.isnan(f[0:7]).all() and np.isnan(f[14:21]).all()
     np.testing.assert_array_equal(f[7:14], pose[7:14])          # the body the push does not move
     np.testing.assert_array_equal(f[21:], seen[21:])            # the time and the clocks
     np.testing.assert_array_equal(pose, np.arange(21) + 1.0)    # the caller's array is not written
@@ -223,7 +221,7 @@ def test_the_va_frame_hides_what_a_free_push_moves_only_while_it_pushes():
 
 def test_the_policy_env_hides_the_drawer_once_its_push_is_the_arms_step():
     """lh2's policy env with hide_pushed: the drawer's and the items' poses as simulated until the push is the
-    right arm's step, then hidden; the frame's size is the plain env's."""
+    right arm's step, then hidden (NaN); the frame's size is the plain env's."""
     from maptca.baselines.handwritten import hand_written_reply
     from maptca.policy.runtime import PolicyEnv, PolicyEnvSpec
 
@@ -237,7 +235,7 @@ def test_the_policy_env_hides_the_drawer_once_its_push_is_the_arms_step():
         push = next(s.key for s in env.env.plan if s.pa == "push")
         env.env.pa_done.update({k: True for k in env.env.pa_done if k != push})
         obs = env._observe(env.env._obs())
-        np.testing.assert_array_equal(obs["va"][:len(poses)], np.tile([0, 0, 0, 1, 0, 0, 0], len(poses) // 7))
+        assert np.isnan(obs["va"][:len(poses)]).all() and np.isfinite(obs["va"][len(poses):]).all()
     finally:
         env.close()
         plain.close()
@@ -753,6 +751,31 @@ def test_a_placing_oracle_sends_the_hand_where_the_object_is_to_rest_plus_its_of
         np.testing.assert_array_equal(got[2:], want[2:])
         with pytest.raises(ValueError, match=rf"plan step {i} \({steps[i].pa}\) is placed: it needs `hands`"):
             placing.label(e.va[t0], e.progress[t0], anchors)
+
+
+def test_a_placing_oracle_fits_where_an_object_rests_on_the_last_frame_that_shows_it(lh1):
+    """With hide_pushed a demo can end on frames that hide the placed objects (lh4's tray push is its last step):
+    the placement is fitted on the last frame that shows them, as if the hidden tail were not there."""
+    from maptca.planner.reward import to_pa_steps
+    from maptca.train.dagger import KeyposeOracle
+    from maptca.train.demos import body_names
+
+    steps, placing = _oracle(lh1, "place")
+    nb = placing.n_bodies
+    tailed = []
+    for e in lh1.episodes:
+        tail = np.repeat(e.va[-1:], 3, axis=0)
+        tail[:, :7 * nb] = np.nan
+        tailed.append(dataclasses.replace(e, va=np.concatenate([e.va, tail]),
+                                          progress=np.concatenate([e.progress, np.repeat(e.progress[-1:], 3, 0)]),
+                                          r_now=np.concatenate([e.r_now, np.repeat(e.r_now[-1:], 3)]),
+                                          action=np.concatenate([e.action, np.repeat(e.action[-1:], 3, 0)])))
+    hidden_end = KeyposeOracle.fit(tailed, to_pa_steps(lh1.data.reply), body_names(lh1.data.lh_demo_root), "place")
+    placed = [i for i, lab in placing.labels.items() if lab.place is not None]
+    assert placed
+    for i in placed:
+        np.testing.assert_allclose(hidden_end.labels[i].place.coef, placing.labels[i].place.coef)
+        np.testing.assert_allclose(hidden_end.labels[i].place.mean, placing.labels[i].place.mean)
 
 
 def test_the_policy_env_reports_each_hands_grasp_site_for_the_oracle(lh1):

@@ -67,6 +67,10 @@ class TCAConfig:
             raise ValueError(f"TCAConfig.demo_token_dim must be >= 1 when use_context is set; got "
                              f"{self.demo_token_dim!r}")
 
+        if self.push_hands and self.hide_pushed:
+            raise ValueError("TCAConfig.push_hands and TCAConfig.hide_pushed cannot both be set: the pushing hand is "
+                             "steered relative to the pushed body, which hide_pushed hides")
+
     def to_dict(self) -> dict:
         out = asdict(self)
         for name in ("push_hands", "hide_pushed"):   # added later: left out at their defaults, so that older run

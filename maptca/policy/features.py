@@ -98,8 +98,11 @@ class VAFeatures:
         through phases the objects do not show (over the handle, down behind it, through it); without its hand
         the policy can tell them apart only by the clock, and it pushes half-way and drags the drawer back (README).
         Only while pushing, as the hand elsewhere teaches "target = here" (`robot_state`).
-        `hidden`: plan row -> bodies (indices) whose poses the frame hides (the origin and the identity quaternion)
-        while that row is active: a free push's `pushed_bodies`. Why: the demos' push targets run a centimetre
+        `hidden`: plan row -> bodies (indices) whose poses the frame hides (NaN: not observed) while that row is
+        active: a free push's `pushed_bodies`. NaN rather than a stand-in pose, so that the demos' statistics are of
+        the visible frames (`build_context`) and the policy reads a hidden entry as their mean (`TCAPolicy`): with
+        the origin written instead, the zeros of lh2's push (a quarter of its frames) set an item's height std from
+        6 to 35 cm, and every other step saw the objects at a sixth of the resolution. Why: the demos' push targets run a centimetre
         ahead of the drawer they drive, so a policy that sees the drawer learns "target = drawer + a little", and
         its target follows the drawer back and forth (a closed loop that leaves it half open); hidden, and with one
         demo's path to follow (`align_pushes`), it closed lh2's drawer in 8 of the 15 test scenes that reached the
@@ -146,7 +149,7 @@ class VAFeatures:
             hide = [b for i, bs in self.hidden.items() if progress[i, 1] > 0.5 for b in bs]
             if hide:
                 env_state = np.array(env_state, np.float64).reshape(self.n_bodies, 7)
-                env_state[hide] = self._fixed_value[:7]
+                env_state[hide] = np.nan
                 env_state = env_state.reshape(-1)
         parts = [env_state, [t / self.horizon], clock]
         if self.robot_state:

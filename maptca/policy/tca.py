@@ -179,7 +179,10 @@ class TCAPolicy(nn.Module):
         c = self.config
         if va.ndim != 3 or va.shape[1:] != (c.window, c.va_dim):
             raise ValueError(f"va must have shape (B, {c.window}, {c.va_dim}); got {tuple(va.shape)}")
-        q_lh, value = self.lh((va - self.va_mean) / self.va_std)
+        x = (va - self.va_mean) / self.va_std
+        if c.hide_pushed:   # a hidden pose (NaN, `VAFeatures`) reads as the visible frames' mean
+            x = torch.nan_to_num(x, nan=0.0)
+        q_lh, value = self.lh(x)
         if c.use_context:
             B = va.shape[0]
             if progress is None or progress.shape != (B, c.max_plan_steps, c.progress_dim):

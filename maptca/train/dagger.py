@@ -324,10 +324,10 @@ def relabel_pushes(episodes: Sequence[DemoEpisode], steps: Sequence, strokes: di
 class Placement:
     """Where a move or a release brings its object, in the plane, relative to the target (the world where the VA
     does not observe it): an affine function of where the objects released earlier into the same target lie,
-    fitted by least squares on the demos' last frames, where every object has come to rest. (Fitted at the step's
-    end instead, a move's last frame or the frame a release opens at, the demos hold the second fruit at one
-    place to 0.1-0.4 cm, over the first, and it rolls into place beside it: as an expert that label released
-    lh1's second fruit in 2 of 12 scenes, against 7 for the resting place.)
+    fitted by least squares on the demos' last frames, where every object has come to rest (the last that show
+    them: `hide_pushed`). (Fitted at the step's end instead, a move's last frame or the frame a release opens at,
+    the demos hold the second fruit at one place to 0.1-0.4 cm, over the first, and it rolls into place beside
+    it: as an expert that label released lh1's second fruit in 2 of 12 scenes, against 7 for the resting place.)
 
     Why: with two fruits for one bowl, the demos set the second beside the first (7.4-8.9 cm from it), and
     where the second lands depends on where the first lies and on where the fruit sits in the hand, not on where
@@ -437,9 +437,10 @@ class KeyposeOracle:
                     opening = active[e.action[active, k * PER_ARM + PER_ARM - 1] < 0.95]
                     if len(opening):
                         opened.append(_body_xyz(e.va[opening[0]], index[s.body])[2] - origin[2])
-                if placing and s.pa in PLACE_PAS:   # where the object came to rest: the demo's last frame
-                    ends.append(e.va[-1])
-                    end_origins.append(_body_xyz(e.va[-1], ref)[:2] if ref is not None else np.zeros(2))
+                if placing and s.pa in PLACE_PAS:   # where the object came to rest: the demo's last frame that
+                    end = e.va[np.flatnonzero(np.isfinite(e.va).all(axis=1))[-1]]   # shows it (`hide_pushed`)
+                    ends.append(end)
+                    end_origins.append(_body_xyz(end, ref)[:2] if ref is not None else np.zeros(2))
             if not offsets:
                 raise ValueError(f"KeyposeOracle: plan step {i} ({s.arm} {s.pa} {s.body}) is active in no demo")
             if s.pa == "release" and not opened:

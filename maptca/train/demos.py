@@ -227,11 +227,15 @@ class PolicyContext:
 
 
 def build_context(episodes: list[DemoEpisode], plan_static: np.ndarray, demo_keyframes: int) -> PolicyContext:
-    """VA and action statistics over all frames; demo tokens from the first episode (the reference demo)."""
+    """VA and action statistics over all frames (a hidden pose's over the frames that show it, `VAFeatures`); demo
+    tokens from the first episode (the reference demo), a hidden pose there at its mean."""
     frames = np.concatenate([e.va for e in episodes])
-    mean, std = frames.mean(axis=0), frames.std(axis=0)
+    seen = np.isfinite(frames).any(axis=0)
+    if not seen.all():
+        raise ValueError(f"build_context: VA features {np.flatnonzero(~seen).tolist()} are hidden in every frame")
+    mean, std = np.nanmean(frames, axis=0), np.nanstd(frames, axis=0)
     ref = episodes[0]
-    va_norm = (ref.va - mean) / np.maximum(std, VA_STD_FLOOR)
+    va_norm = np.nan_to_num((ref.va - mean) / np.maximum(std, VA_STD_FLOOR), nan=0.0)
     static, reward = demo_tokens(va_norm, ref.r_now, ref.progress, demo_keyframes)
     actions = np.concatenate([e.action for e in episodes])
     return PolicyContext(mean.astype(np.float32), std.astype(np.float32), plan_static, static, reward,
