@@ -202,16 +202,18 @@ def test_the_va_frame_hides_what_a_free_push_moves_only_while_it_pushes():
     assert pushed_bodies(reference_plan("lh4"), ("obj_a", "obj_b", "tray")) == {8: [0, 1, 2]}
     assert pushed_bodies(reference_plan("lh3"), ("cup", "kettle")) == {}
     va, plain = VAFeatures("lh2", 3, 100, hidden={push: [0, 2]}), VAFeatures("lh2", 3, 100)
-    assert va.dim == plain.dim
+    assert va.dim == plain.dim + 1                               # the push row's hidden flag
+    assert va.physical_mask().tolist() == plain.physical_mask().tolist() + [0.0]
     pose, clock, state = np.arange(21, dtype=float) + 1.0, np.zeros(2), np.zeros(88)
     progress = np.zeros((len(plan), 3))
-    progress[push - 1, 1] = 1.0              # the release before the push: nothing hidden
-    np.testing.assert_array_equal(va.frame(state, pose, 5, clock, progress), plain.frame(state, pose, 5, clock))
+    progress[push - 1, 1] = 1.0              # the release before the push: nothing hidden, the flag down
+    np.testing.assert_array_equal(va.frame(state, pose, 5, clock, progress),
+                                  np.r_[plain.frame(state, pose, 5, clock), 0.0])
     progress[push - 1, 1], progress[push, 1] = 0.0, 1.0
     f, seen = va.frame(state, pose, 5, clock, progress), plain.frame(state, pose, 5, clock)
-    assert np.isnan(f[0:7]).all() and np.isnan(f[14:21]).all()
+    assert np.isnan(f[0:7]).all() and np.isnan(f[14:21]).all() and f[-1] == 1.0
     np.testing.assert_array_equal(f[7:14], pose[7:14])          # the body the push does not move
-    np.testing.assert_array_equal(f[21:], seen[21:])            # the time and the clocks
+    np.testing.assert_array_equal(f[21:-1], seen[21:])          # the time and the clocks
     np.testing.assert_array_equal(pose, np.arange(21) + 1.0)    # the caller's array is not written
     with pytest.raises(ValueError, match="progress is required with hidden bodies"):
         va.frame(state, pose, 5, clock)
@@ -221,7 +223,7 @@ def test_the_va_frame_hides_what_a_free_push_moves_only_while_it_pushes():
 
 def test_the_policy_env_hides_the_drawer_once_its_push_is_the_arms_step():
     """lh2's policy env with hide_pushed: the drawer's and the items' poses as simulated until the push is the
-    right arm's step, then hidden (NaN); the frame's size is the plain env's."""
+    right arm's step, then hidden (NaN) and flagged (the frame's last entry, one more than the plain env's)."""
     from maptca.baselines.handwritten import hand_written_reply
     from maptca.policy.runtime import PolicyEnv, PolicyEnvSpec
 
@@ -230,12 +232,13 @@ def test_the_policy_env_hides_the_drawer_once_its_push_is_the_arms_step():
     try:
         obs, _ = env.reset(seed=1)
         poses = env.env._obs()["environment_state"]
-        assert obs["va"].shape == plain.observation_space["va"].shape
+        assert obs["va"].shape[0] == plain.observation_space["va"].shape[0] + 1 and obs["va"][-1] == 0.0
         np.testing.assert_allclose(obs["va"][:len(poses)], poses, atol=1e-6)
         push = next(s.key for s in env.env.plan if s.pa == "push")
         env.env.pa_done.update({k: True for k in env.env.pa_done if k != push})
         obs = env._observe(env.env._obs())
         assert np.isnan(obs["va"][:len(poses)]).all() and np.isfinite(obs["va"][len(poses):]).all()
+        assert obs["va"][-1] == 1.0
     finally:
         env.close()
         plain.close()

@@ -99,14 +99,16 @@ class VAFeatures:
         the policy can tell them apart only by the clock, and it pushes half-way and drags the drawer back (README).
         Only while pushing, as the hand elsewhere teaches "target = here" (`robot_state`).
         `hidden`: plan row -> bodies (indices) whose poses the frame hides (NaN: not observed) while that row is
-        active: a free push's `pushed_bodies`. NaN rather than a stand-in pose, so that the demos' statistics are of
-        the visible frames (`build_context`) and the policy reads a hidden entry as their mean (`TCAPolicy`): with
-        the origin written instead, the zeros of lh2's push (a quarter of its frames) set an item's height std from
-        6 to 35 cm, and every other step saw the objects at a sixth of the resolution. Why: the demos' push targets run a centimetre
-        ahead of the drawer they drive, so a policy that sees the drawer learns "target = drawer + a little", and
-        its target follows the drawer back and forth (a closed loop that leaves it half open); hidden, and with one
-        demo's path to follow (`align_pushes`), it closed lh2's drawer in 8 of the 15 test scenes that reached the
-        push, but both pushing tasks' averages fell (opt-in, `TCAConfig.hide_pushed`; docs/experiments.md)."""
+        active: a free push's `pushed_bodies`. Why: the demos' push targets run a centimetre ahead of the drawer
+        they drive, so a policy that sees the drawer learns "target = drawer + a little", and its target follows
+        the drawer back and forth (a closed loop that leaves it half open); hidden, and with one demo's path to
+        follow (`align_pushes`), it closed lh2's drawer in 8 of the 15 test scenes that reached the push, but both
+        pushing tasks' averages fell (opt-in, `TCAConfig.hide_pushed`; docs/experiments.md). NaN rather than a
+        stand-in pose, so that the demos' statistics are those of the visible frames (`build_context`) and the
+        policy reads a hidden entry as their mean (`TCAPolicy`): with the origin written instead, lh2's push (a
+        quarter of its frames) set an item's height std from 6 to 35 cm, so every other step saw the objects at a
+        sixth of the resolution. The frame then ends with one flag per such row (1 while it hides), as a pose read
+        as the mean no longer says it is hidden."""
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1 step; got {horizon}")
         if any(not 0 <= b < n_bodies for b in unoriented):
@@ -128,13 +130,14 @@ class VAFeatures:
             self.fk = {arm: ArmIK(model, arm) for arm in ARMS}
         self.n_bodies, self.horizon = n_bodies, horizon
         self.dim = (7 * n_bodies + 1 + len(ARMS) + (88 + 2 * 9 + 2 * 3 * n_bodies if robot_state else 0)
-                    + (3 * len(ARMS) if push_rows is not None else 0))
+                    + (3 * len(ARMS) if push_rows is not None else 0) + len(self.hidden))
 
     def physical_mask(self) -> np.ndarray:
-        """(F,) 1 for measured physical features (poses, joints), 0 for the time and the phase clocks: BC's input
-        noise models sensing and tracking error, not a wrong clock."""
+        """(F,) 1 for measured physical features (poses, joints), 0 for the time, the phase clocks and the hidden
+        flags: BC's input noise models sensing and tracking error, not a wrong clock."""
         m = np.ones(self.dim, np.float32)
         m[7 * self.n_bodies:7 * self.n_bodies + 1 + len(ARMS)] = 0.0
+        m[self.dim - len(self.hidden):] = 0.0
         return m
 
     def frame(self, state: np.ndarray, env_state: np.ndarray, t: int, clock: np.ndarray,
@@ -166,6 +169,8 @@ class VAFeatures:
             for arm, rows in zip(ARMS, self.push_rows):
                 pushing = any(progress[i, 1] > 0.5 for i in rows)
                 parts.append(self.fk[arm].forward(state[arm_slice(arm)])[0] if pushing else np.zeros(3))
+        if self.hidden:
+            parts.append([float(progress[i, 1] > 0.5) for i in self.hidden])
         return np.concatenate(parts).astype(np.float32)
 
     def frames(self, states: np.ndarray, env_states: np.ndarray, progress: np.ndarray,
