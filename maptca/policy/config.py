@@ -66,10 +66,7 @@ class TCAConfig:
         if self.use_context and self.demo_token_dim < 1:
             raise ValueError(f"TCAConfig.demo_token_dim must be >= 1 when use_context is set; got "
                              f"{self.demo_token_dim!r}")
-
-        if self.push_hands and self.hide_pushed:
-            raise ValueError("TCAConfig.push_hands and TCAConfig.hide_pushed cannot both be set: the pushing hand is "
-                             "steered relative to the pushed body, which hide_pushed hides")
+        check_push_options(self.push_hands, self.hide_pushed)
 
     def to_dict(self) -> dict:
         out = asdict(self)
@@ -77,3 +74,10 @@ class TCAConfig:
             if not out[name]:                         # keys and files still hold
                 del out[name]
         return out
+
+
+def check_push_options(push_hands: bool, hide_pushed: bool) -> None:
+    """The two VA options of a free push exclude each other (checked before the demos are read with them)."""
+    if push_hands and hide_pushed:
+        raise ValueError("push_hands and hide_pushed (bc_checkpoint's config, TCAConfig) cannot both be set: the "
+                         "pushing hand is steered relative to the pushed body, which hide_pushed hides")

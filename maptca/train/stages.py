@@ -20,6 +20,7 @@ from maptca.io_utils import atomic_dir
 from maptca.planner.lh_demo_io import LH_META
 from maptca.planner.reward import to_pa_steps
 from maptca.planner.schema import PlannerReply
+from maptca.policy.config import check_push_options
 from maptca.policy.features import push_rows
 from maptca.policy.runtime import PolicyEnvSpec, va_options
 from maptca.tracking import Tracker
@@ -217,6 +218,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     # their run keys, stay
     free = any(push_rows(data.pa_steps))
     push_hands, hide_pushed = (free and bool(sizes.get(k)) for k in ("push_hands", "hide_pushed"))
+    check_push_options(push_hands, hide_pushed)
     sizes = {**sizes, "push_hands": push_hands, "hide_pushed": hide_pushed}
     episodes, strokes = load_demos(data, push_hands, hide_pushed)
     step_embeddings = embed_plan(data.reply, data.objects, embedder)
