@@ -149,7 +149,8 @@ class VAFeatures:
         if self.hidden:
             if progress is None:
                 raise ValueError("VAFeatures.frame: progress is required with hidden bodies")
-            hide = [b for i, bs in self.hidden.items() if progress[i, 1] > 0.5 for b in bs]
+            hiding = [float(progress[i, 1] > 0.5) for i in self.hidden]   # the rows' flags, the frame's last
+            hide = [b for on, bs in zip(hiding, self.hidden.values()) if on for b in bs]
             if hide:
                 env_state = np.array(env_state, np.float64).reshape(self.n_bodies, 7)
                 env_state[hide] = np.nan
@@ -170,7 +171,7 @@ class VAFeatures:
                 pushing = any(progress[i, 1] > 0.5 for i in rows)
                 parts.append(self.fk[arm].forward(state[arm_slice(arm)])[0] if pushing else np.zeros(3))
         if self.hidden:
-            parts.append([float(progress[i, 1] > 0.5) for i in self.hidden])
+            parts.append(hiding)
         return np.concatenate(parts).astype(np.float32)
 
     def frames(self, states: np.ndarray, env_states: np.ndarray, progress: np.ndarray,

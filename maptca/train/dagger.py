@@ -410,6 +410,8 @@ class KeyposeOracle:
         labels = {}
         labelled = (*ORACLE_PAS, "grasp") if "grasps" in ORACLE_KINDS[kind] else ORACLE_PAS
         placing = "place" in ORACLE_KINDS[kind]
+        # where the objects came to rest: each demo's last frame that shows them (`hide_pushed` hides a tail)
+        rest = [e.va[np.flatnonzero(np.isfinite(e.va).all(axis=1))[-1]] for e in episodes] if placing else []
         for i, s in enumerate(steps):
             if s.pa not in labelled:
                 continue
@@ -420,7 +422,7 @@ class KeyposeOracle:
                 ref = index.get(s.body) if s.pa in ("grasp", "lift") else index.get(s.target)
             offsets, rotations, opened, runs, longest = [], [], [], [], 0.0
             ends, end_origins = [], []   # a placed step: the VA frame at its end, the target's xy in it
-            for e in episodes:
+            for d, e in enumerate(episodes):
                 active = step_frames(e, rows[s.arm], i)
                 if not len(active):
                     continue
@@ -437,10 +439,9 @@ class KeyposeOracle:
                     opening = active[e.action[active, k * PER_ARM + PER_ARM - 1] < 0.95]
                     if len(opening):
                         opened.append(_body_xyz(e.va[opening[0]], index[s.body])[2] - origin[2])
-                if placing and s.pa in PLACE_PAS:   # where the object came to rest: the demo's last frame that
-                    end = e.va[np.flatnonzero(np.isfinite(e.va).all(axis=1))[-1]]   # shows it (`hide_pushed`)
-                    ends.append(end)
-                    end_origins.append(_body_xyz(end, ref)[:2] if ref is not None else np.zeros(2))
+                if placing and s.pa in PLACE_PAS:
+                    ends.append(rest[d])
+                    end_origins.append(_body_xyz(rest[d], ref)[:2] if ref is not None else np.zeros(2))
             if not offsets:
                 raise ValueError(f"KeyposeOracle: plan step {i} ({s.arm} {s.pa} {s.body}) is active in no demo")
             if s.pa == "release" and not opened:
