@@ -1,7 +1,8 @@
 """MLflow tracking: one run per training or evaluation asset, on a local sqlite store by default.
 
 A run is tagged with the Dagster run id, asset key, partition, method and code version, so runs of different
-methods compare side by side in the MLflow UI. A training that resumes after an interruption continues its
+methods compare side by side in the MLflow UI, and with the machine it ran on (`maptca.host.host_tags`: a seed
+fixes a training on one kind of CPU only). A training that resumes after an interruption continues its
 MLflow run (its id is kept with the training state), so its metric curves have no gaps or duplicates.
 
 MLflow 3 refuses a plain file store, so the default is ``sqlite:///<root>/mlflow.db`` with artifacts under
@@ -21,6 +22,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
+
+from maptca.host import host_tags
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +98,7 @@ class Tracker:
             except Exception:  # noqa: BLE001 - a deleted run: start a new one
                 run = None
         if run is None:
-            run = mlflow.start_run(experiment_id=exp_id, run_name=name, tags=tags)
+            run = mlflow.start_run(experiment_id=exp_id, run_name=name, tags={**host_tags(), **tags})
             mlflow.log_params({k: _param(v) for k, v in params.items()})
         logger = RunLogger(mlflow, run.info.run_id)
         try:

@@ -38,3 +38,28 @@ def test_local_store_run_keeps_metrics_and_is_resumed_by_id(tmp_path):
     r = client.get_run(first)
     assert r.data.params["epochs"] == "2" and r.data.tags["method"] == "bc" and r.info.status == "FINISHED"
     assert "nan_is_dropped" not in r.data.metrics
+
+
+def test_a_run_is_tagged_with_the_machine_it_ran_on(tmp_path):
+    """A seed fixes a training on one kind of CPU only, so every run says which CPU and kernels it had."""
+    import torch
+    from mlflow.tracking import MlflowClient
+
+    from maptca.host import cpu_model
+
+    tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
+    with tracker.run("bc", {"method": "bc"}, {}) as run:
+        run_id = run.run_id
+    tags = MlflowClient(tracker.uri).get_run(run_id).data.tags
+    assert tags["host/torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert tags["host/torch"] == torch.__version__ and tags["host/cpu"] == cpu_model() != ""
+    assert tags["method"] == "bc"
+
+
+def test_the_cpu_model_is_read_from_cpuinfo(tmp_path):
+    from maptca.host import cpu_model
+
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nvendor_id\t: GenuineIntel\nmodel name\t: Test CPU @ 2.60GHz\n")
+    assert cpu_model(str(info)) == "Test CPU @ 2.60GHz"
+    assert cpu_model(str(tmp_path / "missing")) != ""   # no cpuinfo: platform's answer

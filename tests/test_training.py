@@ -442,6 +442,8 @@ def test_bc_stage_mlflow_run_has_metrics_tags_and_checkpoint(lh1, tmp_path):
         assert k in run.data.tags, k
     assert run.data.tags["dagster_run_id"] == "dagster-run-1" and run.data.tags["asset"] == "bc_checkpoint"
     assert run.data.tags["partition"] == "lh1" and run.data.tags["code_version"] == BC_CODE_VERSION
+    # the machine, in the run and in the summary (a seed fixes a training on one kind of CPU only)
+    assert summary["host"]["host/torch_cpu_capability"] == run.data.tags["host/torch_cpu_capability"] != ""
     assert run.data.params["epochs"] == "3" and run.data.params["tca.window"] == "2"
     assert [a.path for a in client.list_artifacts(run.info.run_id, "checkpoint")] == ["checkpoint/policy.pt"]
     assert "plots/curves.png" in [a.path for a in client.list_artifacts(run.info.run_id, "plots")]

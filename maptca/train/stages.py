@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from maptca.eval.rollout import EvalResult, evaluate_policy, paired_gain
+from maptca.host import host_tags
 from maptca.io_utils import atomic_dir
 from maptca.planner.lh_demo_io import LH_META
 from maptca.planner.reward import to_pa_steps
@@ -268,7 +269,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
                    "val_samples": kept_stage.val_samples, "dagger_candidates": [c.name for c in candidates],
                    "dagger_corrections": [c.corrections for c in candidates], "dagger_val_pa_success": val_scores,
                    "dagger_kept": candidates[chosen].name, "params": params,
-                   "mlflow_run_id": run.run_id, "resumed_from_epoch": result.resumed_from_epoch}
+                   "mlflow_run_id": run.run_id, "resumed_from_epoch": result.resumed_from_epoch, "host": host_tags()}
         run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success(),
              "eval/sim_unstable_episodes": ev.unstable_episodes()},
             len(result.history))
@@ -333,7 +334,7 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
         summary = {"method": "dappo", "partition": data.partition, "final": final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "global_step": result.global_step,
                    "val_pa_success": val_scores, "val_gain": val_gain, "kept": kept, "params": params,
-                   "mlflow_run_id": run.run_id,
+                   "mlflow_run_id": run.run_id, "host": host_tags(),
                    "resumed_from_iteration": result.resumed_from_iteration}
         run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success(),
              "eval/sim_unstable_episodes": ev.unstable_episodes()},
