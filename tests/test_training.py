@@ -541,6 +541,18 @@ def test_eval_report_reads_the_training_checks_evaluation_from_the_cache(lh1, tm
     assert evaluation_key(lh1.policy, other, seeds, True) != evaluation_key(lh1.policy, lh1.spec, seeds, True)
 
 
+def test_an_evaluation_cached_on_another_machine_is_a_miss(lh1, monkeypatch):
+    """A fixed policy's float results depend on the CPU's instruction set, so the machine is part of the key."""
+    from maptca.eval import cache
+
+    seeds = [20_000]
+    here = cache.evaluation_key(lh1.policy, lh1.spec, seeds, True)
+    assert cache.evaluation_key(lh1.policy, lh1.spec, seeds, True) == here
+    other = {**cache.host_tags(), "host/torch_cpu_capability": "other ISA"}
+    monkeypatch.setattr(cache, "host_tags", lambda: other)
+    assert cache.evaluation_key(lh1.policy, lh1.spec, seeds, True) != here
+
+
 def test_traced_episodes_replay_the_evaluation_of_the_same_seeds(lh1):
     from maptca.eval.rollout import evaluate_policy, trace_episodes
 

@@ -3,8 +3,11 @@ never evaluated twice on the same episodes: `make run` evaluates MAP-TCA's DA-PP
 training asset's check, and ``eval_report`` reads that result when it asks for the same seeds.
 
 The key is a sha256 of the policy's weights and sizes, the env spec with its defaults resolved (task, objects,
-plan and reward, horizon), the seeds, the action mode (mean or sampled), the torch device type, and the source
-of the whole ``maptca`` package plus the robot models: any code change is a miss, never a stale hit.
+plan and reward, horizon), the seeds, the action mode (mean or sampled), the torch device type, the machine
+(`maptca.host.host_tags`: the CPU, the instruction set torch's kernels use, the numeric stack's versions, whose
+float results differ in the last bits, which a closed loop can turn into another outcome), and the source of the
+whole ``maptca`` package plus the robot models: any code change is a miss, never a stale hit, and a cache copied
+to another machine is evaluated again there.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from maptca.eval.rollout import EvalResult
+from maptca.host import host_tags
 from maptca.io_utils import atomic_write_text, files_digest
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
@@ -51,7 +55,7 @@ def evaluation_key(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int],
     device = next(policy.parameters()).device.type
     blob = json.dumps({"policy": policy_digest(policy), "spec": asdict(spec.resolved()),
                        "seeds": [int(s) for s in seeds], "deterministic": deterministic, "device": device,
-                       "source": source_digest()}, sort_keys=True)
+                       "host": host_tags(), "source": source_digest()}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:32]
 
 
