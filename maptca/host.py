@@ -25,13 +25,18 @@ def cpu_model(cpuinfo: str = "/proc/cpuinfo") -> str:
     return platform.processor() or platform.machine()
 
 
-@lru_cache(maxsize=1)
 def host_tags() -> dict[str, str]:
-    """`host/...` tags: the CPU, the instruction set torch's kernels use on it, and the numeric stack's versions."""
+    """`host/...` tags: the CPU, the instruction set torch's kernels use on it, and the numeric stack's versions
+    (a fresh dict each call: the summaries keep theirs, so none may change the cached one)."""
+    return dict(_host_items())
+
+
+@lru_cache(maxsize=1)
+def _host_items() -> tuple[tuple[str, str], ...]:
     import mujoco
     import numpy
     import torch
 
-    return {"host/cpu": cpu_model(), "host/machine": platform.machine(),
-            "host/torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
-            "host/torch": torch.__version__, "host/numpy": numpy.__version__, "host/mujoco": mujoco.__version__}
+    return (("host/cpu", cpu_model()), ("host/machine", platform.machine()),
+            ("host/torch_cpu_capability", torch.backends.cpu.get_cpu_capability()),
+            ("host/torch", torch.__version__), ("host/numpy", numpy.__version__), ("host/mujoco", mujoco.__version__))

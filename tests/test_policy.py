@@ -128,7 +128,8 @@ def test_the_later_va_options_round_trip_and_are_left_out_of_the_dict_at_their_d
     assert "hide_pushed" not in c.to_dict() and not c.hide_pushed
     hiding = TCAConfig(**SIZES, hide_pushed=True)
     assert hiding.to_dict()["hide_pushed"] is True and TCAConfig(**hiding.to_dict()) == hiding
-    with pytest.raises(ValueError, match=r"push_hands and hide_pushed \(bc_checkpoint's config, TCAConfig\) cannot both be set"):
+    with pytest.raises(ValueError,
+                       match=r"push_hands and hide_pushed \(bc_checkpoint's config, TCAConfig\) cannot both be set"):
         TCAConfig(**SIZES, push_hands=True, hide_pushed=True)
 
 
