@@ -19,6 +19,8 @@ import torch
 
 from maptca.train.bc import BCConfig, train_bc
 from maptca.train.build import build_policy, embed_plan
+from maptca.host import host_tags
+from maptca.train import checkpoint
 from maptca.train.checkpoint import CheckpointError, load_file, load_policy, resume_state, save_atomic, save_policy
 from maptca.train.dappo import DAPPOConfig, train_dappo
 from maptca.train.demos import load_lh_demo, split_episodes, to_samples
@@ -257,6 +259,21 @@ def test_build_policy_draws_the_same_initial_weights_from_the_same_seed_and_leav
     assert any(not torch.equal(a[k], c[k]) for k in a if a[k].is_floating_point())
 
 
+def test_a_training_state_written_on_another_machine_resumes_with_a_warning_naming_what_differs(
+        tmp_path, monkeypatch, caplog):
+    """The work is kept, but the user is told the run no longer equals an uninterrupted one (`maptca.host`)."""
+    path = save_atomic(checkpoint.training_state("run-a", epoch=2), tmp_path / "state.pt")
+    with caplog.at_level("WARNING", logger=checkpoint.__name__):
+        assert resume_state(path, "run-a")["epoch"] == 2
+    assert not caplog.records   # the same machine: silent
+    monkeypatch.setattr(checkpoint, "host_tags", lambda: {**host_tags(), "host/torch_cpu_capability": "OTHER"})
+    with caplog.at_level("WARNING", logger=checkpoint.__name__):
+        assert resume_state(path, "run-a")["epoch"] == 2
+    (record,) = caplog.records
+    assert "another machine" in record.getMessage() and "'OTHER' here" in record.getMessage()
+    assert f"{host_tags()['host/torch_cpu_capability']!r} there" in record.getMessage()
+
+
 @pytest.mark.parametrize("ema_decay", [0.0, 0.9])
 def test_bc_resumed_after_an_interruption_equals_the_uninterrupted_run(lh1, tmp_path, ema_decay):
     assert len(lh1.episodes) == 2 and lh1.policy.plan_steps == len(lh1.data.reply.steps)
@@ -274,6 +291,7 @@ def test_bc_resumed_after_an_interruption_equals_the_uninterrupted_run(lh1, tmp_
     with pytest.raises(Interrupt):
         train_bc(part, train, val, cfg, tmp_path / "part.pt", "run-a", on_epoch_end=_interrupt_after(1))
     assert resume_state(tmp_path / "part.pt", "run-a")["epoch"] == 1
+    assert resume_state(tmp_path / "part.pt", "run-a")["host"] == host_tags()   # the machine that wrote it
     assert resume_state(tmp_path / "part.pt", "another-run") is None   # another run's key never resumes it
     resumed = copy.deepcopy(lh1.policy)   # as a restarted process would: fresh weights, the state from the file
     seen = []

@@ -17,7 +17,8 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm import tqdm
 
 from maptca.policy.tca import TCAPolicy
-from maptca.train.checkpoint import restore_training, resume_state, rng_state, save_atomic, torch_threads
+from maptca.train.checkpoint import (restore_training, resume_state, rng_state, save_atomic, torch_threads,
+                                     training_state)
 from maptca.train.demos import Samples
 from maptca.train.losses import demo_loss
 
@@ -152,9 +153,9 @@ def _train_bc(policy, train, val, config, state_path, key, metrics, on_epoch_end
         row = {"epoch": epoch + 1, "losses/bc_train_loss": total / n, "losses/bc_val_loss": evaluate_loss(kept, val_d),
                "initial_train_loss": first_loss}
         result.history.append(row)
-        save_atomic({"run_key": key, "epoch": epoch + 1, "policy": policy.state_dict(), "optimizer": opt.state_dict(),
-                     "rng": rng_state(gen), "history": result.history,
-                     **({"ema": ema.state_dict()} if ema is not None else {})}, state_path)
+        save_atomic(training_state(key, epoch=epoch + 1, policy=policy.state_dict(), optimizer=opt.state_dict(),
+                                   rng=rng_state(gen), history=result.history,
+                                   **({"ema": ema.state_dict()} if ema is not None else {})), state_path)
         if metrics is not None:
             metrics({k: v for k, v in row.items() if k.startswith("losses/")}, epoch + 1)
         if on_epoch_end is not None:

@@ -4,6 +4,7 @@ in the same folder, then a rename, so a run killed mid-write leaves the previous
 
 from __future__ import annotations
 
+import logging
 import os
 from contextlib import contextmanager
 from pathlib import Path
@@ -11,11 +12,14 @@ from typing import Any
 
 import torch
 
+from maptca.host import host_tags
 from maptca.policy.config import TCAConfig
 from maptca.policy.tca import TCAPolicy
 
 
 FORMAT = "maptca.tca/2"   # /2: action normalisation and the BC noise mask are buffers
+
+log = logging.getLogger(__name__)
 
 
 @contextmanager
@@ -95,12 +99,26 @@ def restore_training(state: dict[str, Any], policy: TCAPolicy, optimizer: torch.
     set_rng_state(generator, state["rng"])
 
 
+def training_state(run_key: str, **fields: Any) -> dict[str, Any]:
+    """A training state's payload: the run it belongs to, the machine that wrote it, and `fields`."""
+    return {"run_key": run_key, "host": host_tags(), **fields}
+
+
 def resume_state(path: str | Path, run_key: str) -> dict[str, Any] | None:
-    """The training state at `path` if it belongs to the run `run_key` (same inputs and config), else None."""
+    """The training state at `path` if it belongs to the run `run_key` (same inputs and config), else None.
+
+    A state written on another kind of CPU (or numeric stack) is still resumed, with a warning: the work is
+    kept, but the run then goes on as another draw would, not as the uninterrupted run (`maptca.host`)."""
     path = Path(path)
     if not path.exists():
         return None
     state = load_file(path)
     if state.get("run_key") != run_key:
         return None
+    written_on, here = state.get("host"), host_tags()
+    if written_on is not None and written_on != here:
+        differs = {k: (written_on.get(k), v) for k, v in here.items() if written_on.get(k) != v}
+        log.warning("%s was written on another machine (%s): the resumed run will not equal an uninterrupted "
+                    "run on either; delete the file to train from scratch here", path,
+                    ", ".join(f"{k} {a!r} there, {b!r} here" for k, (a, b) in sorted(differs.items())))
     return state

@@ -78,7 +78,7 @@ from maptca.policy.tca import TCAPolicy
 from maptca.sim.robot import ARMS
 from maptca.sim.vector import VectorEnv
 from maptca.train.bc import BCConfig, BCResult, train_bc
-from maptca.train.checkpoint import resume_state, save_atomic
+from maptca.train.checkpoint import resume_state, save_atomic, training_state
 from maptca.train.demos import DemoEpisode, Samples, step_frames
 
 log = logging.getLogger(__name__)
@@ -725,8 +725,8 @@ def _round_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeOr
     else:
         found = collect_corrections(policy, spec, oracle, dagger.seeds(round_), dagger.num_envs, dagger.stride,
                                     cap, num_workers)
-        save_atomic({"run_key": key, "va": found.va, "progress": found.progress, "r_now": found.r_now,
-                     "action": found.action}, path)
+        save_atomic(training_state(key, va=found.va, progress=found.progress, r_now=found.r_now,
+                                   action=found.action), path)
     log.info("DAgger round %d (%s): %d corrections from %d scenes", round_, tag, len(found),
              dagger.episodes)
     return found

@@ -26,7 +26,8 @@ from maptca.policy.features import WindowBuffer
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.vector import VectorEnv
-from maptca.train.checkpoint import restore_training, resume_state, rng_state, save_atomic, torch_threads
+from maptca.train.checkpoint import (restore_training, resume_state, rng_state, save_atomic, torch_threads,
+                                     training_state)
 from maptca.train.demos import Samples
 from maptca.train.losses import clipped_policy_loss, demo_loss, encoder_value_loss, gae
 
@@ -284,9 +285,9 @@ def train_dappo(policy: TCAPolicy, env_spec: PolicyEnvSpec, demos: Samples, conf
                    "charts/demo_lambda": 0.0 if warmup else lam, "charts/learning_rate": config.lr,
                    "charts/SPS": ro.steps / seconds, "charts/rollout_SPS": ro.steps / ro.seconds}
             result.history.append(row)
-            save_atomic({"run_key": key, "iteration": it + 1, "global_step": result.global_step,
-                         "policy": policy.state_dict(), "optimizer": opt.state_dict(), "rng": rng_state(gen),
-                         "history": result.history}, state_path)
+            save_atomic(training_state(key, iteration=it + 1, global_step=result.global_step,
+                                       policy=policy.state_dict(), optimizer=opt.state_dict(), rng=rng_state(gen),
+                                       history=result.history), state_path)
             if metrics is not None:
                 metrics({k: v for k, v in row.items() if "/" in k}, result.global_step)
             log.info("DA-PPO iteration %d: return %.1f, PA success %.2f, %.0f steps/s", it + 1,
