@@ -14,6 +14,7 @@ import torch
 from maptca.policy.action import ACTION_DIM, PER_ARM, command_from_action, pose_action, rot6d_to_mat
 from maptca.policy.config import TCAConfig
 from maptca.policy.features import windows
+from maptca.policy.inference import forward_fixed_rows
 from maptca.policy.tca import TCAPolicy
 from maptca.train.bc import LOG_STD_RANGE, BCConfig, evaluate_loss, train_bc
 from maptca.train.demos import Samples
@@ -69,6 +70,24 @@ def test_forward_shapes_with_and_without_context():
         pol(va, progress, None)
     with pytest.raises(ValueError, match=r"plan_static must have shape \(<= 10, 12\)"):
         TCAPolicy(TCAConfig(**SIZES), plan_static=torch.zeros(11, P))
+
+
+def test_fixed_row_inference_gives_a_row_the_same_bits_whatever_the_number_of_rows_beside_it():
+    """An env's action must not depend on num_envs: torch's CPU kernels round differently at different batch
+    sizes (`maptca.policy.inference`)."""
+    pol = _policy()
+    va, progress, r_now = _inputs(13)
+    mean13, value13 = forward_fixed_rows(pol, va, progress, r_now)
+    assert mean13.shape == (13, ACTION_DIM) and value13.shape == (13,)
+    for n in (1, 3, 8):   # fewer rows than a chunk, exactly one, and (13) one and a padded one
+        mean, value = forward_fixed_rows(pol, va[:n], progress[:n], r_now[:n])
+        assert torch.equal(mean, mean13[:n]) and torch.equal(value, value13[:n])
+    last, _ = forward_fixed_rows(pol, va[12:], progress[12:], r_now[12:])
+    assert torch.equal(last, mean13[12:])   # the row's position in its chunk does not matter either
+    with torch.no_grad():   # and it is the policy's forward pass, not another function
+        torch.testing.assert_close(mean13, pol(va, progress, r_now)[0])
+    with pytest.raises(ValueError, match="at least one row"):
+        forward_fixed_rows(pol, va[:0], progress[:0], r_now[:0])
 
 
 @torch.no_grad()

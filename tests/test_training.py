@@ -574,17 +574,23 @@ def test_an_evaluation_cached_on_another_machine_is_a_miss(lh1, monkeypatch):
 def test_traced_episodes_replay_the_evaluation_of_the_same_seeds(lh1):
     from maptca.eval.rollout import evaluate_policy, trace_episodes
 
-    seeds = [10_000, 10_002]
+    seeds = [10_000, 10_001, 10_002]
     policy = copy.deepcopy(lh1.policy)
-    with torch.no_grad():   # distinct per-seed episodes: a policy that moves, so the two scenes' returns differ
+    with torch.no_grad():   # distinct per-seed episodes: a policy that moves, so the scenes' returns differ
         policy.head[1].bias.add_(0.3)
-    result = evaluate_policy(policy, lh1.spec, seeds, num_envs=2, num_workers=0, progress=False)
-    traces = trace_episodes(policy, lh1.spec, seeds)   # stepped together, one batched policy call per step
-    assert [t.seed for t in traces] == seeds and traces[0].plan_keys == result.plan_keys
-    assert [len(t.reward) for t in traces] == result.lengths.tolist()
-    assert [t.reward.sum() for t in traces] == pytest.approx(result.returns.tolist(), rel=1e-5)
-    assert [t.done[-1].tolist() for t in traces] == result.done.tolist()
+    result = evaluate_policy(policy, lh1.spec, seeds, num_envs=3, num_workers=0, progress=False)
+    # a recording traces some of the evaluated episodes, stepped together (one batched policy call per step)
+    traces = trace_episodes(policy, lh1.spec, [10_000, 10_002])
+    assert [t.seed for t in traces] == [10_000, 10_002] and traces[0].plan_keys == result.plan_keys
+    assert [len(t.reward) for t in traces] == result.lengths[[0, 2]].tolist()
+    assert [t.reward.sum() for t in traces] == pytest.approx(result.returns[[0, 2]].tolist(), rel=1e-5)
+    assert [t.done[-1].tolist() for t in traces] == result.done[[0, 2]].tolist()
     assert traces[0].reward.sum() != pytest.approx(traces[1].reward.sum())
+    # one env at a time (another batch size: another kernel path on some CPUs) plays the same episodes, to the bit
+    alone = evaluate_policy(policy, lh1.spec, seeds, num_envs=1, num_workers=0, progress=False)
+    assert alone.returns.tolist() == result.returns.tolist() and alone.done.tolist() == result.done.tolist()
+    (single,) = trace_episodes(policy, lh1.spec, [10_001])
+    assert single.reward.sum() == result.returns[1]
 
 
 def test_an_episode_cut_by_an_unstable_simulation_is_counted_and_kept_in_the_cache(lh1, tmp_path):

@@ -14,6 +14,7 @@ import torch
 from tqdm import tqdm
 
 from maptca.policy.features import WindowBuffer
+from maptca.policy.inference import forward_fixed_rows
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.vector import VectorEnv
@@ -90,8 +91,8 @@ def evaluate_policy(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int]
 def _act(policy: TCAPolicy, va: np.ndarray, progress: np.ndarray, r_now: np.ndarray, deterministic: bool,
          gen: torch.Generator, device) -> np.ndarray:
     """(N, A) env actions for N envs' windows: the Gaussian's mean, or a sample of it."""
-    mean, _ = policy(torch.tensor(va, device=device), torch.tensor(progress, device=device),
-                     torch.tensor(r_now, device=device))
+    mean, _ = forward_fixed_rows(policy, torch.tensor(va, device=device), torch.tensor(progress, device=device),
+                                 torch.tensor(r_now, device=device))   # an env's action: not its neighbours'
     action = mean if deterministic else mean + policy.log_std.exp() * torch.randn(mean.shape, generator=gen).to(device)
     return policy.env_action(action).cpu().numpy().astype(np.float64)
 
