@@ -106,6 +106,11 @@ class BCCheckpointConfig(_TrainingConfig):
     dagger_val_episodes: int = Field(default=25, ge=0, description="validation scenes (seeds from 30000) that BC's "
                                      "and every chain's rounds' policies run; the best is the checkpoint (0: the "
                                      "last chain's last round)")
+    dagger_val_top: int = Field(default=0, ge=0, description="the best candidates on the validation scenes that "
+                                "run dagger_val_more_episodes more (the next seeds); the best on all of them is the "
+                                "checkpoint (0: the best on dagger_val_episodes)")
+    dagger_val_more_episodes: int = Field(default=75, ge=0, description="the further validation scenes of the "
+                                          "dagger_val_top best candidates")
     extra_seeds: list[int] = Field(default=[], description="further seeds at which the candidate the validation "
                                    "keeps is trained again from scratch (its held-out split, weights, batches and "
                                    "DAgger scenes' corrections); the validation then keeps the best of all "
@@ -174,8 +179,8 @@ def dagger_settings(config: BCCheckpointConfig):
     return DAggerConfig(rounds=config.dagger_rounds, episodes=config.dagger_episodes, num_envs=config.dagger_envs,
                         stride=config.dagger_stride, demo_repeat=config.dagger_demo_repeat,
                         stall_factors=config.dagger_stall_factors, oracles=config.dagger_oracles,
-                        val_episodes=config.dagger_val_episodes,
-                        val_seed0=VAL_SEED)
+                        val_episodes=config.dagger_val_episodes, val_seed0=VAL_SEED,
+                        val_top=config.dagger_val_top, val_more_episodes=config.dagger_val_more_episodes)
 
 
 def dagger_trainings(config: BCCheckpointConfig) -> int:

@@ -1091,6 +1091,36 @@ def test_dagger_keeps_the_round_whose_policy_does_best_on_the_validation_scenes(
     assert "val_episodes" not in dagger.training_fields() and "stall_factors" in dagger.training_fields()
 
 
+def test_the_best_candidates_run_more_validation_scenes_and_the_best_on_all_of_them_is_kept(dagger_runs, lh1,
+                                                                                              tmp_path):
+    from dataclasses import replace
+
+    from maptca.eval.rollout import evaluate_policy
+    from maptca.train.dagger import DAggerConfig, revalidate_top
+
+    untrained = build_policy(lh1.episodes, lh1.data.reply, embed_plan(lh1.data.reply, lh1.data.objects,
+                                                                      lh1.embedder), SIZES, seed=0)
+    trained = dagger_runs.full
+    dagger = replace(dagger_runs.dagger, val_episodes=2, val_seed0=30_000, val_top=2, val_more_episodes=3)
+    assert dagger.more_val_seeds == [30_002, 30_003, 30_004]   # after the first scenes, none shared
+    assert "val_top" not in dagger.training_fields()   # choosing among the trainings retrains nothing
+    # the untrained policy twice (the same weights: a chain that trained nothing new) ranked first on the first
+    # scenes: the second distinct candidate is the trained one, and the copy runs nothing
+    policies, scores = [untrained, trained, copy.deepcopy(untrained)], [0.9, 0.5, 0.9]
+    kept, pooled = revalidate_top(policies, scores, lh1.spec, dagger, tmp_path, num_workers=1)
+    more = [evaluate_policy(p, lh1.spec, [30_002, 30_003, 30_004], num_envs=2, num_workers=1,
+                            progress=False).average_pa_success() for p in (untrained, trained)]
+    assert set(pooled) == {0, 1}
+    assert pooled[0] == pytest.approx((2 * 0.9 + 3 * more[0]) / 5)
+    assert pooled[1] == pytest.approx((2 * 0.5 + 3 * more[1]) / 5)
+    assert kept == max(pooled, key=lambda i: (pooled[i], -i))
+    # one candidate re-validated: it is kept, whatever the others scored
+    assert revalidate_top(policies, [0.1, 0.9, 0.1], lh1.spec, replace(dagger, val_top=1), tmp_path,
+                          num_workers=1)[0] == 1
+    with pytest.raises(ValueError, match=r"val_top 3 needs validation scenes.*val_more_episodes 0"):
+        DAggerConfig(val_top=3, val_more_episodes=0)
+
+
 def test_bc_stage_with_dagger_logs_every_rounds_epochs_and_its_settings(lh1, tmp_path):
     from mlflow.tracking import MlflowClient
 
@@ -1156,6 +1186,27 @@ def test_bc_stage_trains_the_kept_chain_again_at_each_extra_seed_and_keeps_the_b
     assert run.data.params["extra_seeds"] == "[1]"
     val = MlflowClient(tracking_uri=tracker.uri).get_metric_history(run.info.run_id, "dagger/val_average_pa_success")
     assert [m.value for m in sorted(val, key=lambda m: m.step)] == scores
+
+
+def test_bc_stage_keeps_the_best_of_its_re_validated_candidates_and_logs_their_scores(lh1, tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    from maptca.tracking import Tracker
+    from maptca.train import stages
+    from maptca.train.dagger import DAggerConfig
+
+    dagger = DAggerConfig(rounds=1, episodes=1, num_envs=1, val_episodes=1, val_top=2, val_more_episodes=1)
+    tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
+    summary = stages.run_bc_stage(lh1.data, SIZES, BCConfig(epochs=2, batch_size=128, threads=1), 0.5,
+                                  tmp_path / "out", tmp_path / "work", tracker, {},
+                                  stages.CheckpointEval(1, 10_000, num_envs=1), lh1.embedder, dagger=dagger)
+    names, again = summary["dagger_candidates"], summary["dagger_revalidated"]
+    assert names == ["bc", "round1/stall1.5"] and set(again) == set(names)   # both are the top 2
+    assert summary["dagger_kept"] == max(names, key=lambda n: (again[n], -names.index(n)))
+    run = MlflowClient(tracking_uri=tracker.uri).get_run(summary["mlflow_run_id"])
+    pooled = MlflowClient(tracking_uri=tracker.uri).get_metric_history(run.info.run_id,
+                                                                        "dagger/val_all_average_pa_success")
+    assert [m.value for m in sorted(pooled, key=lambda m: m.step)] == pytest.approx([again[n] for n in names])
 
 
 def test_bc_stage_without_dagger_validates_bc_at_each_extra_seed(lh1, tmp_path):

@@ -125,12 +125,21 @@ class DAggerConfig:
     oracles: tuple[str, ...] = ("plain",)
     val_episodes: int = 25    # validation scenes each round's policy runs to pick the best (0: keep the last)
     val_seed0: int = 30_000   # their seeds: val_seed0, ... (apart from the rounds' and the evaluation's)
+    # the checkpoint's choice: the val_top best candidates on those scenes run val_more_episodes more (the next
+    # seeds), and the best on all of them is kept (0: the best on val_episodes)
+    val_top: int = 0
+    val_more_episodes: int = 75
 
     def __post_init__(self):
         if self.rounds < 0:
             raise ValueError(f"DAggerConfig.rounds must be >= 0; got {self.rounds!r}")
-        if self.val_episodes < 0:
-            raise ValueError(f"DAggerConfig.val_episodes must be >= 0; got {self.val_episodes!r}")
+        for name in ("val_episodes", "val_top", "val_more_episodes"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"DAggerConfig.{name} must be >= 0; got {getattr(self, name)!r}")
+        if self.val_top and not (self.val_episodes and self.val_more_episodes):
+            raise ValueError(f"DAggerConfig.val_top {self.val_top!r} needs validation scenes to rank the candidates "
+                             f"and more to score the best on; got val_episodes {self.val_episodes!r}, "
+                             f"val_more_episodes {self.val_more_episodes!r}")
         for name in ("episodes", "num_envs", "stride", "demo_repeat"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DAggerConfig.{name} must be >= 1; got {getattr(self, name)!r}")
@@ -166,6 +175,12 @@ class DAggerConfig:
     def val_seeds(self) -> list[int]:
         """The validation scenes every candidate runs."""
         return list(range(self.val_seed0, self.val_seed0 + self.val_episodes))
+
+    @property
+    def more_val_seeds(self) -> list[int]:
+        """The further validation scenes the `val_top` best candidates run."""
+        start = self.val_seed0 + self.val_episodes
+        return list(range(start, start + self.val_more_episodes))
 
     def training_fields(self) -> dict:
         """The fields the trainings depend on (a run key's part): the validation only picks among them."""
@@ -712,6 +727,36 @@ def select_round(policies: Sequence[TCAPolicy], spec: PolicyEnvSpec, dagger: DAg
     log.info("DAgger validation (%d scenes): average PA success %s; policy %d kept", dagger.val_episodes,
              " / ".join(f"{s:.3f}" for s in scores), best)
     return best, scores
+
+
+def revalidate_top(policies: Sequence[TCAPolicy], scores: Sequence[float], spec: PolicyEnvSpec,
+                   dagger: DAggerConfig, cache_dir: Path | None = None, num_workers: int | None = None
+                   ) -> tuple[int, dict[int, float]]:
+    """The best of the `dagger.val_top` best candidates on the validation scenes (`scores`, distinct weights
+    only) on those and `dagger.more_val_seeds` together, and those candidates' scores on all of them (index ->
+    average PA success, weighted by scenes); the earliest of a tie.
+
+    Why: the best of 9-11 candidates on 25 scenes is partly the luckiest, since one candidate's score there has
+    a standard error of 0.03-0.05 and the candidates differ by about as much; scored on 100 scenes the first
+    three are ranked about twice as finely (docs/experiments.md, "Re-validating the best candidates")."""
+    from maptca.eval.cache import policy_digest
+
+    top, seen = [], set()
+    for i in sorted(range(len(scores)), key=lambda i: (-scores[i], i)):
+        digest = policy_digest(policies[i])   # a chain that trained nothing new has its parent's weights
+        if digest not in seen:
+            seen.add(digest)
+            top.append(i)
+        if len(top) == dagger.val_top:
+            break
+    more = best_on_validation([policies[i] for i in top], spec, dagger.more_val_seeds, dagger.num_envs,
+                              num_workers, cache_dir)[1]
+    n, m = dagger.val_episodes, dagger.val_more_episodes
+    pooled = {i: (n * scores[i] + m * s) / (n + m) for i, s in zip(top, more)}
+    best = max(top, key=lambda i: (pooled[i], -i))
+    log.info("DAgger re-validation (%d more scenes) of policies %s: %s; policy %d kept", m, top,
+             " / ".join(f"{pooled[i]:.3f}" for i in top), best)
+    return best, pooled
 
 
 def _round_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeOracle, dagger: DAggerConfig,

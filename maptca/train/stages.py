@@ -28,8 +28,8 @@ from maptca.tracking import Tracker
 from maptca.train.bc import BCConfig, BCResult, run_key, train_bc
 from maptca.train.build import build_policy, embed_plan
 from maptca.train.checkpoint import load_policy, save_policy
-from maptca.train.dagger import (Candidate, DAggerConfig, KeyposeOracle, fit_strokes, relabel_pushes, select_round,
-                                 train_with_corrections)
+from maptca.train.dagger import (Candidate, DAggerConfig, KeyposeOracle, fit_strokes, relabel_pushes, revalidate_top,
+                                 select_round, train_with_corrections)
 from maptca.train.dappo import DAPPOConfig, train_dappo
 from maptca.train.demos import align_pushes, body_names, load_lh_demo, split_episodes, to_samples
 from maptca.viz.plots import plot_curves
@@ -260,14 +260,19 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
                 resumed = offset + stage.result.resumed_from_epoch
         if extra_seeds:   # only the new policies run the validation: seed 0's scores stand
             chosen, val_scores = select_round(policies, spec, dagger, evaluation.cache_dir, scored=val_scores)
+        pooled: dict[int, float] = {}
+        if dagger.val_top and len(val_scores) > 1:   # the checkpoint's choice, on more scenes
+            chosen, pooled = revalidate_top(policies, val_scores, spec, dagger, evaluation.cache_dir)
         for i, score in enumerate(val_scores):   # step: the candidate's index (BC 0, then each chain's rounds)
-            run({"dagger/val_average_pa_success": score}, i)
+            run({"dagger/val_average_pa_success": score,
+                 **({"dagger/val_all_average_pa_success": pooled[i]} if i in pooled else {})}, i)
         policy, result, kept_stage = policies[chosen], BCResult(history, resumed), owners[chosen]
         ev = evaluation.run(policy, spec)
         summary = {"method": "bc", "partition": data.partition, "final": result.final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "train_samples": kept_stage.train_samples,
                    "val_samples": kept_stage.val_samples, "dagger_candidates": [c.name for c in candidates],
                    "dagger_corrections": [c.corrections for c in candidates], "dagger_val_pa_success": val_scores,
+                   "dagger_revalidated": {candidates[i].name: score for i, score in pooled.items()},
                    "dagger_kept": candidates[chosen].name, "params": params,
                    "mlflow_run_id": run.run_id, "resumed_from_epoch": result.resumed_from_epoch, "host": host_tags()}
         run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success(),
