@@ -240,11 +240,14 @@ def training_metadata(summary: dict, out: Path) -> dict:
 
 
 def _dagger_metadata(summary: dict) -> dict:
-    """Per candidate of the DAgger validation (BC, each chain's rounds): its score and corrections; the kept one."""
+    """Per candidate of the DAgger validation (BC, each chain's rounds): its score and corrections; the best
+    ones' scores on the further validation scenes too; the kept one."""
     names = summary["dagger_candidates"]
     return {"dagger_val_pa_success": MetadataValue.json(dict(zip(names, (round(v, 3) for v in
                                                                       summary["dagger_val_pa_success"])))),
             "dagger_corrections": MetadataValue.json(dict(zip(names, summary["dagger_corrections"]))),
+            **({"dagger_revalidated": MetadataValue.json({k: round(v, 3) for k, v in again.items()})}
+               if (again := summary.get("dagger_revalidated")) else {}),
             "dagger_kept": summary["dagger_kept"]}
 
 

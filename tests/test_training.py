@@ -1207,6 +1207,10 @@ def test_bc_stage_keeps_the_best_of_its_re_validated_candidates_and_logs_their_s
     pooled = MlflowClient(tracking_uri=tracker.uri).get_metric_history(run.info.run_id,
                                                                         "dagger/val_all_average_pa_success")
     assert [m.value for m in sorted(pooled, key=lambda m: m.step)] == pytest.approx([again[n] for n in names])
+    from assets_defs.training import _dagger_metadata   # and the Dagster metadata shows them
+
+    assert _dagger_metadata(summary)["dagger_revalidated"].data == {n: round(v, 3) for n, v in again.items()}
+    assert "dagger_revalidated" not in _dagger_metadata({**summary, "dagger_revalidated": {}})
 
 
 def test_bc_stage_without_dagger_validates_bc_at_each_extra_seed(lh1, tmp_path):
