@@ -207,7 +207,10 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     of them (its whole chain: the held-out split, BC's weights and batches, the DAgger scenes its BC policy
     drives, the retraining), and the validation then keeps the best of all the candidates. A stage's figure moves
     by about +-0.05 with its seed, and its validation ranks the seeds as the test scenes do (lh4's chain at seeds
-    0 / 1 / 2: validation 0.747 / 0.76 / 0.689, test 0.751 / 0.80 / 0.707; docs/experiments.md)."""
+    0 / 1 / 2: validation 0.747 / 0.76 / 0.689, test 0.751 / 0.80 / 0.707; docs/experiments.md).
+
+    With `dagger.val_top`, the checkpoint is the best of that many best candidates on the validation scenes and
+    `dagger.val_more_episodes` more (`revalidate_top`)."""
     dagger = dagger or DAggerConfig()
     if extra_seeds and not dagger.val_episodes:
         raise ValueError(f"extra_seeds {list(extra_seeds)!r} need validation scenes to choose among the seeds; "
