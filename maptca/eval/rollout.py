@@ -88,9 +88,10 @@ def evaluate_policy(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int]
     return result
 
 
-def _act(policy: TCAPolicy, va: np.ndarray, progress: np.ndarray, r_now: np.ndarray, deterministic: bool,
-         gen: torch.Generator, device) -> np.ndarray:
-    """(N, A) env actions for N envs' windows: the Gaussian's mean, or a sample of it."""
+def env_actions(policy: TCAPolicy, va: np.ndarray, progress: np.ndarray, r_now: np.ndarray, device,
+                deterministic: bool = True, gen: torch.Generator | None = None) -> np.ndarray:
+    """(N, A) env actions for N envs' windows: the Gaussian's mean, or a sample of it (from `gen`); every closed
+    loop's policy call (the evaluation, its recordings, DAgger's rollouts)."""
     mean, _ = forward_fixed_rows(policy, torch.tensor(va, device=device), torch.tensor(progress, device=device),
                                  torch.tensor(r_now, device=device))   # an env's action: not its neighbours'
     action = mean if deterministic else mean + policy.log_std.exp() * torch.randn(mean.shape, generator=gen).to(device)
@@ -117,7 +118,7 @@ def _run(policy, spec, seeds, num_envs, num_workers, deterministic, progress, de
             final: dict[int, dict] = {}   # env -> the info of its episode's last step
             va = win.buf
             while not finished[:len(batch)].all():
-                action = _act(policy, va, obs["progress"], obs["r_now"][:, 0], deterministic, gen, device)
+                action = env_actions(policy, va, obs["progress"], obs["r_now"][:, 0], device, deterministic, gen)
                 obs, reward, term, trunc, infos = venv.step(action)
                 ended = term | trunc
                 live = ~finished
@@ -172,9 +173,9 @@ def trace_episodes(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int],
         live = list(range(len(seeds)))
         gen = torch.Generator().manual_seed(0)
         while live:
-            actions = _act(policy, np.concatenate([wins[i].buf for i in live]),
-                           np.stack([obs[i]["progress"] for i in live]), np.stack([obs[i]["r_now"][0] for i in live]),
-                           deterministic, gen, device)
+            actions = env_actions(policy, np.concatenate([wins[i].buf for i in live]),
+                                  np.stack([obs[i]["progress"] for i in live]),
+                                  np.stack([obs[i]["r_now"][0] for i in live]), device, deterministic, gen)
             still = []
             for i, action in zip(live, actions):
                 obs[i], reward, term, trunc, info = envs[i].step(action)

@@ -70,10 +70,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from maptca.eval.rollout import best_on_validation
+from maptca.eval.rollout import best_on_validation, env_actions
 from maptca.policy.action import PER_ARM
 from maptca.policy.features import CLOCK_SCALE, WindowBuffer, active_row, arm_rows, free_push, pushing_hand
-from maptca.policy.inference import forward_fixed_rows
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.robot import ARMS
@@ -579,10 +578,7 @@ def collect_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeO
             anchors: list[dict[int, np.ndarray]] = [{} for _ in range(num_envs)]
             t = 0
             while not finished.all():
-                mean, _ = forward_fixed_rows(policy, torch.tensor(va, device=device),
-                                             torch.tensor(obs["progress"], device=device),
-                                             torch.tensor(obs["r_now"][:, 0], device=device))
-                action = policy.env_action(mean).cpu().numpy().astype(np.float64)
+                action = env_actions(policy, va, obs["progress"], obs["r_now"][:, 0], device)
                 for j in np.flatnonzero(~finished):
                     frame, prog = va[j, -1], obs["progress"][j]
                     for arm, rows in oracle.rows.items():
