@@ -36,14 +36,24 @@ CONFIG_TAG = "maptca/config_hashes"   # run tag: JSON {asset key: hash of the co
 UNPARTITIONED = "-"
 
 
+# Telemetry off: these machines are offline. The `maptca` library logs through Python's logging (it imports no
+# dagster); managing its loggers puts those lines (resumes, validation choices, evaluation-cache hits) into each
+# run's structured event log, where the UI shows and filters them, instead of only into stderr.
+DAGSTER_YAML = ("telemetry:\n  enabled: false\n"
+                "python_logs:\n  managed_python_loggers:\n    - maptca\n  python_log_level: INFO\n")
+_EARLIER_DAGSTER_YAML = "telemetry:\n  enabled: false\n"   # what earlier versions wrote: upgraded in place
+
+
 def ensure_dagster_home() -> Path:
-    """Resolves $DAGSTER_HOME (default ./.dagster_home), creating it and a dagster.yaml if missing (telemetry
-    off: these machines are offline)."""
+    """Resolves $DAGSTER_HOME (default ./.dagster_home), creating it and its dagster.yaml (`DAGSTER_YAML`) if
+    missing. A dagster.yaml a user wrote is left as it is."""
     home = Path(os.environ.get("DAGSTER_HOME") or ".dagster_home").resolve()
     home.mkdir(parents=True, exist_ok=True)
     cfg = home / "dagster.yaml"
-    if not cfg.exists():
-        cfg.write_text("telemetry:\n  enabled: false\n")
+    if not cfg.exists() or cfg.read_text() == _EARLIER_DAGSTER_YAML:
+        tmp = cfg.with_name(cfg.name + ".tmp")
+        tmp.write_text(DAGSTER_YAML)
+        tmp.replace(cfg)
     os.environ["DAGSTER_HOME"] = str(home)
     return home
 

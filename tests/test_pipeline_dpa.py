@@ -152,6 +152,9 @@ def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
     metrics = json.loads((policy.parent / "metrics.json").read_text())
     assert metrics["resumed_from_epoch"] >= 1 and len(metrics["history"]) == 400
     assert metrics["mlflow_run_id"] == killed_run   # the same MLflow run, continued
+    # the library's own log line about it is in the run's structured event log (dagster.yaml's managed loggers)
+    bc_run = instance.get_latest_materialization_event(AssetKey("bc_checkpoint")).run_id
+    assert any((e.user_message or "").startswith("BC resumes after epoch") for e in instance.all_logs(bc_run))
     base.append("bc_checkpoint.epochs=400")
     sets += ["--set", "bc_checkpoint.epochs=400"]
 
