@@ -18,7 +18,6 @@ import functools
 import hashlib
 import inspect
 import json
-import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -30,32 +29,11 @@ from dagster import AssetKey, AssetRecordsFilter, AssetSelection, DagsterInstanc
 from assets_defs import ALL_ASSETS, ALL_CHECKS, Storage
 from assets_defs.partitions import seen_task, variant_partitions
 from assets_defs.presets import PRESETS, run_config
+from pipelines.dagster_home import ensure_dagster_home
 
 CODE_VERSION_TAG = "dagster/code_version"
 CONFIG_TAG = "maptca/config_hashes"   # run tag: JSON {asset key: hash of the config it ran with}
 UNPARTITIONED = "-"
-
-
-# Telemetry off: these machines are offline. The `maptca` library logs through Python's logging (it imports no
-# dagster); managing its loggers puts those lines (resumes, validation choices, evaluation-cache hits) into each
-# run's structured event log, where the UI shows and filters them, instead of only into stderr.
-DAGSTER_YAML = ("telemetry:\n  enabled: false\n"
-                "python_logs:\n  managed_python_loggers:\n    - maptca\n  python_log_level: INFO\n")
-_EARLIER_DAGSTER_YAML = "telemetry:\n  enabled: false\n"   # what earlier versions wrote: upgraded in place
-
-
-def ensure_dagster_home() -> Path:
-    """Resolves $DAGSTER_HOME (default ./.dagster_home), creating it and its dagster.yaml (`DAGSTER_YAML`) if
-    missing. A dagster.yaml a user wrote is left as it is."""
-    home = Path(os.environ.get("DAGSTER_HOME") or ".dagster_home").resolve()
-    home.mkdir(parents=True, exist_ok=True)
-    cfg = home / "dagster.yaml"
-    if not cfg.exists() or cfg.read_text() == _EARLIER_DAGSTER_YAML:
-        tmp = cfg.with_name(cfg.name + ".tmp")
-        tmp.write_text(DAGSTER_YAML)
-        tmp.replace(cfg)
-    os.environ["DAGSTER_HOME"] = str(home)
-    return home
 
 
 def config_hashes(config: dict[str, Any], storage: Storage) -> dict[str, str]:
