@@ -37,13 +37,17 @@ PRESETS: dict[str, dict[str, Any]] = {
         "dappo_checkpoint": {"config": {"iterations": 5, "num_envs": 8, "eval_episodes": 25, "eval_envs": 25,
                                         "val_episodes": 25}},
     }},
-    # the paper's scale: 500 parallel envs (a GPU box: add --set dappo_checkpoint.device=cuda), 50 LH demos
+    # the paper's scale: 500 parallel envs (a GPU box: add --set dappo_checkpoint.device=cuda), 50 LH demos.
+    # DA-PPO's minibatches of 4096 take a fifth of the default step (lr 2e-6, four update epochs): with a clean
+    # gradient Adam's first steps (about lr on every weight) add up in one direction, and at 1e-5 the first
+    # actor update on 64 envs' minibatches of 4096 reached a KL of 0.24, twelve times target_kl; at 2e-6 it
+    # was 0.01 and the policy gained 0.058 on lh3 (docs/experiments.md, "Larger batches and a smaller step")
     "paper": {"ops": {
         "pa_dataset": {"config": {"rounds": 50, "workers": 8}},
         "lh_demo": {"config": {"demos": 50, "max_tries": 200}},
         "bc_checkpoint": {"config": {"epochs": 100, "d_model": 128, "window": 8, "eval_episodes": 25}},
         "dappo_checkpoint": {"config": {"iterations": 500, "num_envs": 500, "num_workers": 16, "eval_episodes": 25,
-                                        "minibatch_size": 4096}},
+                                        "minibatch_size": 4096, "lr": 2e-6, "update_epochs": 4}},
     }},
 }
 

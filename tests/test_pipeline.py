@@ -85,6 +85,21 @@ def test_dappo_validates_against_bc_for_map_tca_at_the_default_preset_only():
     assert DAPPOCheckpointConfig(**run_config("smoke")["ops"]["dappo_checkpoint"]["config"]).val_episodes == 0
 
 
+def test_the_paper_presets_large_minibatches_take_the_smaller_step():
+    """Minibatches of 4096 at the default lr (1e-5) overshot target_kl twelvefold on the first actor update
+    (docs/experiments.md, "Larger batches and a smaller step"); the paper preset and its baselines learn at 2e-6."""
+    from assets_defs.baselines import BaselineCheckpointConfig
+    from assets_defs.training import DAPPOCheckpointConfig
+
+    ops = run_config("paper")["ops"]
+    sections = {"dappo_checkpoint": DAPPOCheckpointConfig(**ops["dappo_checkpoint"]["config"]),
+                **{n: BaselineCheckpointConfig(**ops[n]["config"]).dappo for n in ("tca_checkpoint", "damat_checkpoint")}}
+    for name, dappo in sections.items():
+        assert (dappo.minibatch_size, dappo.lr, dappo.update_epochs) == (4096, 2e-6, 4), name
+    default = DAPPOCheckpointConfig(**run_config("default")["ops"]["dappo_checkpoint"]["config"])
+    assert (default.minibatch_size, default.lr) == (512, 1e-5)
+
+
 def test_storage_writes_atomically(tmp_path):
     storage = Storage(root=str(tmp_path))
     with storage.atomic_dir("a", "b") as tmp:
