@@ -590,7 +590,8 @@ def test_traced_episodes_replay_the_evaluation_of_the_same_seeds(lh1):
     alone = evaluate_policy(policy, lh1.spec, seeds, num_envs=1, num_workers=0, progress=False)
     assert alone.returns.tolist() == result.returns.tolist() and alone.done.tolist() == result.done.tolist()
     (single,) = trace_episodes(policy, lh1.spec, [10_001])
-    assert single.reward.sum() == result.returns[1]
+    # summed in the evaluation's order, step by step (numpy's sum is pairwise: another rounding in the last bits)
+    assert np.cumsum(single.reward)[-1] == result.returns[1]
 
 
 def test_an_episode_cut_by_an_unstable_simulation_is_counted_and_kept_in_the_cache(lh1, tmp_path):
