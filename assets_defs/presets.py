@@ -38,10 +38,9 @@ PRESETS: dict[str, dict[str, Any]] = {
                                         "val_episodes": 25}},
     }},
     # the paper's scale: 500 parallel envs (a GPU box: add --set dappo_checkpoint.device=cuda), 50 LH demos.
-    # DA-PPO's minibatches of 4096 take a fifth of the default step (lr 2e-6, four update epochs): with a clean
-    # gradient Adam's first steps (about lr on every weight) add up in one direction, and at 1e-5 the first
-    # actor update on 64 envs' minibatches of 4096 reached a KL of 0.24, twelve times target_kl; at 2e-6 it
-    # was 0.01 and the policy gained 0.058 on lh3 (docs/experiments.md, "Larger batches and a smaller step")
+    # DA-PPO's minibatches of 4096 take a fifth of the default step: their clean gradients make Adam's first
+    # steps (about lr per weight) add up, overshooting target_kl at 1e-5 (docs/experiments.md, "Larger batches
+    # and a smaller step")
     "paper": {"ops": {
         "pa_dataset": {"config": {"rounds": 50, "workers": 8}},
         "lh_demo": {"config": {"demos": 50, "max_tries": 200}},
