@@ -11,7 +11,6 @@ from pydantic import Field
 from assets_defs.code_version import code_version_of
 from assets_defs.lineage import latest_path
 from assets_defs.resources import Storage
-from assets_defs.scene import scene
 from maptca.data.collect import collect_demos, recording_jobs
 from maptca.data.dpa import DPASummary, write_dpa
 from maptca.data.integrity import check_dpa
@@ -43,7 +42,7 @@ class PADatasetConfig(Config):
     rrd_episodes_per_pa: int = Field(default=2, ge=1, description="episodes per PA in the rerun recording")
 
 
-@asset(code_version=PA_DATASET_CODE_VERSION, group_name="data", kinds={"lerobot"}, deps=[scene])
+@asset(code_version=PA_DATASET_CODE_VERSION, group_name="data", kinds={"lerobot"})
 def pa_dataset(context: AssetExecutionContext, config: PADatasetConfig, storage: Storage) -> MaterializeResult:
     """Primitive-action demonstrations (DPA) of every PA and arm on seen objects, as a LeRobot v3.0 dataset."""
     root = storage.dataset_path(config.repo_id)

@@ -5,9 +5,10 @@
 
 Incremental: an asset is recomputed (for a partition) only when it has no materialization there yet, when its
 code version or its config (preset section plus resource config) changed since, when the artifact its
-``path`` metadata names is gone, or when an asset it depends on was materialized after it; so whatever is
-downstream of a recomputed asset is recomputed with it. Assets run in dependency order, in stages: an
-unpartitioned stage is one run, a partitioned stage one run per partition.
+``path`` metadata names is gone, or when an asset it depends on changed after it (materialized since, and not
+to the same content hash); so whatever is downstream of a recomputed asset that changed is recomputed with it.
+Assets run in dependency order, one Dagster run per stale asset and partition, each judged once the assets it
+depends on have run.
 The runs show up in the Dagster UI (``make dev``) because both use the same $DAGSTER_HOME.
 """
 
@@ -32,6 +33,9 @@ from assets_defs.presets import PRESETS, run_config
 from pipelines.dagster_home import ensure_dagster_home
 
 CODE_VERSION_TAG = "dagster/code_version"
+DATA_VERSION_TAG = "dagster/data_version"
+USER_DATA_VERSION_TAG = "dagster/data_version_is_user_provided"
+INPUT_DATA_VERSION_TAG = "dagster/input_data_version/"   # + upstream key: the version a materialization read
 CONFIG_TAG = "maptca/config_hashes"   # run tag: JSON {asset key: hash of the config it ran with}
 UNPARTITIONED = "-"
 
@@ -59,7 +63,7 @@ def _upstream(key: AssetKey) -> tuple[AssetKey, ...]:
 
 
 def stages() -> list[tuple[Any, list[AssetKey]]]:
-    """The asset keys in dependency order, cut into runs of (partitions definition or None, keys): each stage
+    """The asset keys in dependency order, cut into stages of (partitions definition or None, keys): each stage
     runs once (unpartitioned) or once per partition of its definition, after the stages it depends on."""
     by_key, order, seen = _assets_by_key(), [], set()
 
@@ -152,14 +156,39 @@ def _is_stale(instance: DagsterInstance, key: AssetKey, partition: str | None, h
     path = mat.metadata.get("path")
     if path is not None and not Path(str(path.value)).exists():
         return True
-    for up in _upstream(key):
-        if up not in by_key:
-            continue
-        # a partitioned upstream of an unpartitioned asset counts with its newest partition
-        up_record = _latest(instance, up, _upstream_partition(by_key[up].partitions_def, partition))
-        if up_record is not None and up_record.timestamp > record.timestamp:
-            return True
-    return False
+    return any(_upstream_changed(instance, mat, record.timestamp, up, partition)
+               for up in _upstream(key) if up in by_key)
+
+
+def _upstream_changed(instance: DagsterInstance, mat, materialized_at: float, up: AssetKey,
+                      partition: str | None) -> bool:
+    """Whether upstream `up` changed since `mat` (the downstream materialization at `partition`) read it.
+
+    An upstream materialized since then counts as changed unless it carries a content hash (a user-provided
+    data version: scene, DPA, D_RAG, plan, reward) equal to the one `mat` recorded reading: recomputing an
+    upstream to the same bytes (a comment edited in a module it hashes) does not retrain what lies below it.
+    A version Dagster derived from code and inputs says only that the recipe is the same, so it never counts
+    as unchanged. An unpartitioned asset reading every partition of `up` counts with its newest partition.
+    """
+    up_pdef = _assets_by_key()[up].partitions_def
+    up_partition = _upstream_partition(up_pdef, partition)
+    up_record = _latest(instance, up, up_partition)
+    if up_record is None or up_record.timestamp <= materialized_at:
+        return False
+    if up_pdef is not None and up_partition is None:
+        return True
+    up_tags = up_record.asset_materialization.tags
+    read = mat.tags.get(INPUT_DATA_VERSION_TAG + up.to_user_string())
+    if read is None or up_tags.get(USER_DATA_VERSION_TAG) != "true":
+        return True
+    return read != input_data_version(up_tags[DATA_VERSION_TAG], partitioned=up_pdef is not None)
+
+
+def input_data_version(data_version: str, partitioned: bool) -> str:
+    """The input data version Dagster records for an upstream materialization read by one downstream
+    partition: the version itself, or for a partitioned upstream the sha256 over the versions of the
+    partitions read (here one), as dagster's DataVersionCache computes it."""
+    return hashlib.sha256(data_version.encode()).hexdigest() if partitioned else data_version
 
 
 def run(preset: str, partitions: Sequence[str] | None = None, output_root: str = "outputs",
@@ -192,23 +221,23 @@ def run(preset: str, partitions: Sequence[str] | None = None, output_root: str =
     for pdef, keys in stages():
         for partition in stage_partitions(pdef, partitions):
             label = partition or UNPARTITIONED
-            stale: list[AssetKey] = []
-            for k in keys:   # in dependency order: downstream of a stale key in this stage is stale too
+            done.setdefault(label, [])
+            # one run per stale asset, in dependency order, each judged after its upstream ran: an upstream
+            # recomputed to the same content hash (a refactored planner writing the same plan) leaves the
+            # assets below it as they are
+            for k in keys:
                 if only and k.to_user_string() not in only:
                     continue
-                if force or _is_stale(instance, k, partition, hashes) or any(u in stale for u in _upstream(k)):
-                    stale.append(k)
-            done.setdefault(label, [])
-            if not stale:
-                continue
-            t0 = time.perf_counter()
-            result = materialize([*ALL_ASSETS, *ALL_CHECKS], instance=instance, partition_key=partition,
-                                 run_config=_config_for(config, stale), resources={"storage": storage},
-                                 selection=AssetSelection.assets(*stale), tags=tags)
-            names = sorted(e.asset_key.to_user_string() for e in result.get_asset_materialization_events())
-            print(f"{label}: materialized {', '.join(names)} in {time.perf_counter() - t0:.1f} s "
-                  f"(run {result.run_id[:8]}, preset {preset})", flush=True)
-            done[label] += names
+                if not (force or _is_stale(instance, k, partition, hashes)):
+                    continue
+                t0 = time.perf_counter()
+                result = materialize([*ALL_ASSETS, *ALL_CHECKS], instance=instance, partition_key=partition,
+                                     run_config=_config_for(config, [k]), resources={"storage": storage},
+                                     selection=AssetSelection.assets(k), tags=tags)
+                names = sorted(e.asset_key.to_user_string() for e in result.get_asset_materialization_events())
+                print(f"{label}: materialized {', '.join(names)} in {time.perf_counter() - t0:.1f} s "
+                      f"(run {result.run_id[:8]}, preset {preset})", flush=True)
+                done[label] += names
     for label, names in done.items():
         if not names:
             print(f"{label}: up to date, nothing recomputed")

@@ -168,7 +168,7 @@ def test_run_main_rejects_bad_input(tmp_path, monkeypatch):
 
 def test_stages_follow_dependencies():
     order = [k.to_user_string() for _, keys in run_main.stages() for k in keys]
-    assert order.index("scene") < order.index("pa_dataset")
+    assert order.index("scene") < order.index("lh_plan") and order.index("d_rag") < order.index("lh_plan")
     assert [p for p, _ in run_main.stages()][:2] == [variant_partitions, None]
     # the baselines (seen tasks) train before the evaluation that reads them, which comes before table_ii
     for early, late in (("lh_teleop_dataset", "tca_checkpoint"), ("tca_checkpoint", "eval_report"),

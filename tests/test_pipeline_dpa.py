@@ -98,6 +98,12 @@ def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
 
     # nothing changed: nothing recomputed
     assert run_main.run("smoke", ["lh1"], **kw) == {"lh1": [], "-": []}
+    # another variant's scene (which the DPA does not read), then lh1's scene and plan recomputed to the same
+    # bytes: their content hashes are unchanged, so nothing below them is recomputed
+    assert run_main.run("smoke", ["lh2"], only=["scene"], **kw) == {"lh2": ["scene"], "-": []}
+    assert _sorted(run_main.run("smoke", ["lh1"], only=["scene", "lh_plan"], force=True, **kw)) == {
+        "lh1": ["lh_plan", "scene"], "-": []}
+    assert run_main.run("smoke", ["lh1"], **kw) == {"lh1": [], "-": []}
     # only the evaluation episode count changed: only the evaluation reruns
     assert _sorted(run_main.run("smoke", ["lh1"], overrides=["eval_report.episodes=1"], **kw)) == {
         "lh1": ["eval_report"], "-": ["table_ii"]}
@@ -132,11 +138,14 @@ def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
     assert not list(plan_file.parent.parent.glob(".lh1.*")), "no half-written plan folder"
 
 
-    # a new request (the planner's prompt): the planner outputs and everything downstream are recomputed, not the
-    # DPA, D_RAG, the scene or the baselines
+    # a reworded request (the planner's prompt): the plan is recomputed; the composer plans the same steps for it,
+    # so the plan's content hash is unchanged and nothing below it is retrained (the DPA and D_RAG, upstream,
+    # stay as they are too)
+    reply_before = json.loads(plan_file.read_text())["reply"]
     base = ["pa_dataset.rounds=2", "lh_plan.request=Put both fruits into the bowl."]
-    assert _sorted(run_main.run("smoke", ["lh1"], overrides=base, **kw)) == {
-        "lh1": ["bc_checkpoint", "dappo_checkpoint", "eval_report", "lh_demo", "lh_plan", "r_llm"], "-": ["table_ii"]}
+    assert run_main.run("smoke", ["lh1"], overrides=base, **kw) == {"lh1": ["lh_plan"], "-": []}
+    plan = json.loads(plan_file.read_text())
+    assert plan["request"] == "Put both fruits into the bowl." and plan["reply"] == reply_before
     cli = ["--preset", "smoke", "--partitions", "lh1", "--output-root", str(out), "--datasets-root", str(datasets)]
     sets = [x for o in base for x in ("--set", o)]
 
