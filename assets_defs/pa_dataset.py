@@ -27,6 +27,9 @@ PA_DATASET_CODE_VERSION = code_version_of(
     "maptca.sim.scene", "maptca.sim.objects", "maptca.sim.targets", "maptca.sim.geometry", "maptca.sim.handles",
     "maptca.sim.robot", "maptca.io_utils", extra_files=["robot_models/*.xml"])
 RRD_NAME = "demos.rrd"
+# settings that do not change the recorded demos (the worker count) or only the rerun view beside them: kept out
+# of the dataset's stored config, so changing them re-records to the same content hash and retrains nothing
+NOT_IN_DATA = {"workers", "rrd_episodes_per_pa"}
 
 
 class PADatasetConfig(Config):
@@ -51,7 +54,8 @@ def pa_dataset(context: AssetExecutionContext, config: PADatasetConfig, storage:
     context.log.info(f"recording {len(jobs)} sessions ({config.rounds} rounds) on {config.workers} workers -> {root}")
     summary = write_dpa(
         collect_demos(jobs, workers=config.workers, camera=camera), root, config.repo_id, fps=25,
-        image_shape=None if camera is None else (camera.height, camera.width, 3), config=config.model_dump())
+        image_shape=None if camera is None else (camera.height, camera.width, 3),
+        config=config.model_dump(exclude=NOT_IN_DATA))
     rrd = write_dpa_recording(root, root / "viz" / RRD_NAME, per_pa=config.rrd_episodes_per_pa)
     return MaterializeResult(
         data_version=DataVersion(_content_hash(root)),

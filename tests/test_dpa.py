@@ -9,7 +9,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from maptca.data.collect import recording_jobs
+from assets_defs.pa_dataset import _content_hash
+from maptca.data.collect import collect_demos, recording_jobs
 from maptca.data.dpa import DPA_EPISODES, load_dpa, read_dpa_meta, write_dpa
 from maptca.data.features import ACTION, ACTION_TASK_SPACE, DONE, OBS_ENV_STATE, OBS_STATE, REWARD, dpa_features
 from maptca.data.integrity import check_dpa
@@ -96,6 +97,25 @@ def test_only_successful_demos_and_failures_counted(dpa, tmp_path):
     assert s.failures[failed[0].pa][failed[0].arm] >= 1
     assert s.total_episodes == meta["summary"]["total_episodes"] - 1
     assert set(meta["pa_specs"]) == set(PRIMITIVE_ACTIONS)
+
+
+def test_recording_is_reproducible_and_its_hash_location_free(dpa, tmp_path):
+    """The content hash is the DPA's data version (what lets a re-record leave D_RAG and the plans as they are):
+    the same seeds give the same demos on any worker count, and the same demos written elsewhere the same hash."""
+    root, demos, _ = dpa
+    jobs = recording_jobs(1, seed=3)[:3]
+    serial = list(collect_demos(jobs, workers=0, progress=False))
+    pooled = [d for d in demos if d.seed in {seed for _, seed in jobs}]
+    assert len(serial) == len(pooled) > 0
+    for a, b in zip(serial, pooled):
+        assert (a.pa, a.arm, a.seed, a.success) == (b.pa, b.arm, b.seed, b.success)
+        np.testing.assert_array_equal(a.state, b.state)
+        np.testing.assert_array_equal(a.action, b.action)
+    elsewhere = tmp_path / "moved" / "dpa"
+    write_dpa(iter(demos), elsewhere, "maptca/dpa", fps=25, config={"rounds": 1})
+    assert _content_hash(elsewhere) == _content_hash(root)
+    write_dpa(iter(demos), elsewhere, "maptca/dpa", fps=25, config={"rounds": 2})
+    assert _content_hash(elsewhere) != _content_hash(root)
 
 
 def test_every_episode_ends_on_its_sparse_reward(dpa):

@@ -126,6 +126,13 @@ def test_smoke_graph_incremental_and_interrupted(tmp_path, monkeypatch):
     assert meta["config"]["rounds"] == 2 and meta["summary"]["total_episodes"] > episodes_1
     assert _check_passed(instance)
     assert run_main.run("smoke", ["lh1"], overrides=["pa_dataset.rounds=2"], **kw) == {"lh1": [], "-": []}
+    # the worker count is config, not data: pa_dataset re-records (there and back) to the same content hash, and
+    # nothing below it is recomputed
+    hash_2 = _content_hash(root)
+    assert run_main.run("smoke", ["lh1"], overrides=["pa_dataset.rounds=2", "pa_dataset.workers=0"], **kw) == {
+        "lh1": [], "-": ["pa_dataset"]}
+    assert run_main.run("smoke", ["lh1"], overrides=["pa_dataset.rounds=2"], **kw) == {"lh1": [], "-": ["pa_dataset"]}
+    assert _content_hash(root) == hash_2
 
     # a planner server that is down: the run fails naming it, and the last good plan stays as it was
     plan_file = out / "planner" / "lh1" / "plan.json"

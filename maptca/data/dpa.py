@@ -92,8 +92,10 @@ def write_dpa(demos: Iterable[PADemo], root: str | Path, repo_id: str, fps: int,
         pq.write_table(pa.Table.from_pylist(rows), out / DPA_EPISODES)
         summary = DPASummary(str(root), _nested(episodes), _nested(frames), _nested(failures),
                              len(rows), int(sum(frames.values())), int(sum(failures.values())))
+        # no absolute path in the files: the same demos written elsewhere are the same bytes (and content hash)
+        counts = {k: v for k, v in asdict(summary).items() if k != "root"}
         meta = {"format": FORMAT, "repo_id": repo_id, "fps": fps, "pa_specs": pa_specs(),
-                "summary": asdict(summary), "config": config or {}}
+                "summary": counts, "config": config or {}}
         (out / DPA_META).write_text(json.dumps(meta, indent=1, default=str))
     log.info("DPA: %d episodes, %d frames, %d failed demos -> %s", summary.total_episodes, summary.total_frames,
              summary.total_failures, root)
