@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import pydantic
-from dagster import AssetKey, AssetRecordsFilter, AssetSelection, DagsterInstance, materialize
+from dagster import AssetKey, AssetRecordsFilter, AssetSelection, DagsterInstance, DataProvenance, materialize
 
 from assets_defs import ALL_ASSETS, ALL_CHECKS, Storage
 from assets_defs.partitions import seen_task, variant_partitions
@@ -34,8 +34,6 @@ from pipelines.dagster_home import ensure_dagster_home
 
 CODE_VERSION_TAG = "dagster/code_version"
 DATA_VERSION_TAG = "dagster/data_version"
-USER_DATA_VERSION_TAG = "dagster/data_version_is_user_provided"
-INPUT_DATA_VERSION_TAG = "dagster/input_data_version/"   # + upstream key: the version a materialization read
 CONFIG_TAG = "maptca/config_hashes"   # run tag: JSON {asset key: hash of the config it ran with}
 UNPARTITIONED = "-"
 
@@ -178,10 +176,11 @@ def _upstream_changed(instance: DagsterInstance, mat, materialized_at: float, up
     if up_pdef is not None and up_partition is None:
         return True
     up_tags = up_record.asset_materialization.tags
-    read = mat.tags.get(INPUT_DATA_VERSION_TAG + up.to_user_string())
-    if read is None or up_tags.get(USER_DATA_VERSION_TAG) != "true":
+    up_provenance, provenance = DataProvenance.from_tags(up_tags), DataProvenance.from_tags(mat.tags)
+    read = provenance.input_data_versions.get(up) if provenance is not None else None
+    if read is None or up_provenance is None or not up_provenance.is_user_provided:
         return True
-    return read != input_data_version(up_tags[DATA_VERSION_TAG], partitioned=up_pdef is not None)
+    return read.value != input_data_version(up_tags[DATA_VERSION_TAG], partitioned=up_pdef is not None)
 
 
 def input_data_version(data_version: str, partitioned: bool) -> str:
