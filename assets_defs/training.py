@@ -5,7 +5,7 @@ R_LLM from the BC weights), one per scene variant, each one MLflow run."""
 import base64
 import json
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 from dagster import (AssetCheckExecutionContext, AssetCheckResult, AssetCheckSeverity, AssetExecutionContext, Config,
                      MaterializeResult, MetadataValue, asset, asset_check)
@@ -19,9 +19,10 @@ from assets_defs.planner import _load_reply, lh_plan, r_llm
 from assets_defs.resources import Storage
 from maptca.sim.tasks import variant
 
-POLICY_MODULES = ("maptca.policy.tca", "maptca.policy.config", "maptca.policy.features", "maptca.policy.action",
-                  "maptca.policy.runtime", "maptca.train.demos", "maptca.train.build", "maptca.train.losses",
-                  "maptca.train.checkpoint", "maptca.train.stages", "maptca.eval.rollout", "maptca.tracking")
+POLICY_MODULES = ("maptca.policy.tca", "maptca.policy.ensemble", "maptca.policy.config", "maptca.policy.features",
+                  "maptca.policy.action", "maptca.policy.runtime", "maptca.train.demos", "maptca.train.build",
+                  "maptca.train.losses", "maptca.train.checkpoint", "maptca.train.stages", "maptca.eval.rollout",
+                  "maptca.tracking")
 BC_MODULES = (*POLICY_MODULES, "maptca.train.bc", "maptca.train.dagger", "maptca.sim.vector")
 DAPPO_MODULES = (*POLICY_MODULES, "maptca.train.dappo", "maptca.sim.vector")
 BC_CODE_VERSION = code_version_of(*BC_MODULES)
@@ -111,6 +112,13 @@ class BCCheckpointConfig(_TrainingConfig):
                                 "checkpoint (0: the best on dagger_val_episodes)")
     dagger_val_more_episodes: int = Field(default=75, ge=0, description="the further validation scenes of the "
                                           "dagger_val_top best candidates")
+    dagger_val_ensembles: list[int] = Field(default=[], description="member counts k (2 to dagger_val_top): the "
+                                            "ensemble of the k best re-validated candidates (their commands "
+                                            "averaged) runs the same scenes, and is the checkpoint if it scores "
+                                            "above the best single candidate")
+    dagger_val_ensemble_combine: Literal["mean", "medoid"] = Field(
+        default="mean", description="how an ensemble combines its members' commands: their mean, or per arm the "
+        "command of the member nearest the others (\"medoid\")")
     extra_seeds: list[int] = Field(default=[], description="further seeds at which the candidate the validation "
                                    "keeps is trained again from scratch (its held-out split, weights, batches and "
                                    "DAgger scenes' corrections); the validation then keeps the best of all "
@@ -180,7 +188,9 @@ def dagger_settings(config: BCCheckpointConfig):
                         stride=config.dagger_stride, demo_repeat=config.dagger_demo_repeat,
                         stall_factors=config.dagger_stall_factors, oracles=config.dagger_oracles,
                         val_episodes=config.dagger_val_episodes, val_seed0=VAL_SEED,
-                        val_top=config.dagger_val_top, val_more_episodes=config.dagger_val_more_episodes)
+                        val_top=config.dagger_val_top, val_more_episodes=config.dagger_val_more_episodes,
+                        val_ensemble_sizes=config.dagger_val_ensembles,
+                        val_ensemble_combine=config.dagger_val_ensemble_combine)
 
 
 def dagger_trainings(config: BCCheckpointConfig) -> int:
@@ -241,13 +251,15 @@ def training_metadata(summary: dict, out: Path) -> dict:
 
 def _dagger_metadata(summary: dict) -> dict:
     """Per candidate of the DAgger validation (BC, each chain's rounds): its score and corrections; the best
-    ones' scores on the further validation scenes too; the kept one."""
+    ones' scores on the further validation scenes too, and their ensembles'; the kept one."""
     names = summary["dagger_candidates"]
     return {"dagger_val_pa_success": MetadataValue.json(dict(zip(names, (round(v, 3) for v in
                                                                       summary["dagger_val_pa_success"])))),
             "dagger_corrections": MetadataValue.json(dict(zip(names, summary["dagger_corrections"]))),
             **({"dagger_revalidated": MetadataValue.json({k: round(v, 3) for k, v in again.items()})}
                if (again := summary.get("dagger_revalidated")) else {}),
+            **({"dagger_ensembles": MetadataValue.json({k: round(v, 3) for k, v in ens.items()})}
+               if (ens := summary.get("dagger_ensembles")) else {}),
             "dagger_kept": summary["dagger_kept"]}
 
 

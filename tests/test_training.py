@@ -1423,3 +1423,157 @@ def test_the_demos_push_frames_are_relabelled_with_the_strokes_label_from_the_ha
     assert not np.array_equal(out.action[5:, 10:13], action[5:, 10:13]) and e.action is action   # a copy
     held = [PAStep("right", "grasp", "drawer", None), PAStep("right", "push", "drawer", None)]
     assert fit_strokes([e], held, ["drawer"]) == {}
+
+
+# --- ensembles of candidates ------------------------------------------------------------------------------------
+def _shifted(policy, offset: float):
+    """A copy of `policy` whose action normalisation is moved: the same net, other env commands."""
+    other = copy.deepcopy(policy)
+    with torch.no_grad():
+        other.action_mean += offset
+        other.action_std *= 1.5
+    return other
+
+
+def test_an_ensemble_commands_the_mean_of_its_members_commands_and_saves_as_one_policy_file(lh1, dagger_runs,
+                                                                                            tmp_path):
+    from maptca.eval.cache import policy_digest
+    from maptca.policy.ensemble import TCAEnsemble
+    from maptca.policy.tca import TCAPolicy
+
+    members = [lh1.policy, dagger_runs.full, _shifted(dagger_runs.full, 0.05)]
+    ensemble = TCAEnsemble(members)
+    s = lh1.samples.take(slice(0, 5))
+    with torch.no_grad():
+        mean, value = ensemble(s.va, s.progress, s.r_now)
+        outs = [m(s.va, s.progress, s.r_now) for m in members]
+    # every member's command in env units (each its own action normalisation), averaged
+    by_hand = torch.stack([m.env_action(o[0]) for m, o in zip(members, outs)]).mean(0)
+    torch.testing.assert_close(ensemble.env_action(mean), by_hand)
+    torch.testing.assert_close(value, torch.stack([o[1] for o in outs]).mean(0))
+    assert not torch.allclose(ensemble.env_action(mean), members[0].env_action(outs[0][0]))
+    # the medoid: per row and arm, the member's command with the least summed distance to the others' (in the
+    # first member's normalised units), taken whole
+    for order in ([0, 1, 2], [2, 0, 1]):   # whichever member comes first
+        ms, os_ = [members[i] for i in order], [outs[i] for i in order]
+        medoid = TCAEnsemble(ms, combine="medoid")
+        with torch.no_grad():
+            picked = medoid.env_action(medoid(s.va, s.progress, s.r_now)[0])
+        commands = [m.env_action(o[0]) for m, o in zip(ms, os_)]
+        z = [ms[0].normalize_action(c).numpy() for c in commands]
+        for row in range(len(picked)):
+            for cols in (slice(0, 10), slice(10, 20)):   # each arm's command
+                cost = [sum(np.linalg.norm(z[i][row, cols] - z[j][row, cols]) for j in range(3)) for i in range(3)]
+                torch.testing.assert_close(picked[row, cols], commands[int(np.argmin(cost))][row, cols])
+    for combine, policy in (("mean", ensemble), ("medoid", medoid)):   # one file, its rule kept
+        save_policy(policy, tmp_path / f"{combine}.pt", {"method": "bc"})
+        loaded, meta = load_policy(tmp_path / f"{combine}.pt")
+        assert isinstance(loaded, TCAEnsemble) and len(loaded.members) == 3 and meta == {"method": "bc"}
+        assert loaded.combine == combine and policy_digest(loaded) == policy_digest(policy)
+    assert policy_digest(medoid) != policy_digest(TCAEnsemble(medoid.members))   # a rule's episodes are its own
+        with torch.no_grad():
+            torch.testing.assert_close(loaded(s.va, s.progress, s.r_now)[0], policy(s.va, s.progress, s.r_now)[0])
+    with pytest.raises(ValueError, match="combine must be one of .*'median'"):
+        TCAEnsemble(members, combine="median")
+    save_policy(lh1.policy, tmp_path / "single.pt", {})
+    assert type(load_policy(tmp_path / "single.pt")[0]) is TCAPolicy   # a single policy's file is as before
+    with pytest.raises(ValueError, match="at least 2 members; got 1"):
+        TCAEnsemble([lh1.policy])
+    other = build_policy(lh1.episodes, lh1.data.reply, embed_plan(lh1.data.reply, lh1.data.objects, lh1.embedder),
+                         {**SIZES, "d_model": 16}, seed=0)
+    with pytest.raises(ValueError, match=r"member 1 has d_model=16 where member 0 has 32"):
+        TCAEnsemble([lh1.policy, other])
+
+
+def test_an_ensemble_of_one_policy_twice_runs_its_episodes(dagger_runs, lh1):
+    from maptca.eval.rollout import evaluate_policy
+    from maptca.policy.ensemble import TCAEnsemble
+
+    seeds = [30_000, 30_001]
+    alone = evaluate_policy(dagger_runs.full, lh1.spec, seeds, num_envs=2, num_workers=1, progress=False)
+    twice = evaluate_policy(TCAEnsemble([dagger_runs.full, copy.deepcopy(dagger_runs.full)]), lh1.spec, seeds,
+                            num_envs=2, num_workers=1, progress=False)
+    assert (twice.done == alone.done).all() and twice.lengths.tolist() == alone.lengths.tolist()
+    np.testing.assert_allclose(twice.returns, alone.returns, rtol=1e-4)
+
+
+def test_the_ensembles_of_the_best_re_validated_candidates_are_scored_on_the_same_scenes(dagger_runs, lh1,
+                                                                                        tmp_path):
+    from dataclasses import replace
+
+    from maptca.eval.rollout import evaluate_policy
+    from maptca.policy.ensemble import TCAEnsemble
+    from maptca.train.dagger import DAggerConfig, validate_ensembles
+
+    policies = [lh1.policy, dagger_runs.full, _shifted(dagger_runs.full, 0.05)]
+    dagger = replace(dagger_runs.dagger, val_episodes=1, val_seed0=30_000, val_top=3, val_more_episodes=1,
+                     val_ensemble_sizes=(2, 3))
+    assert "val_ensemble_sizes" not in dagger.training_fields()   # an ensemble retrains nothing
+    # two re-validated candidates: the best two (1, then 2) make the pair, and there are too few for three
+    (members, ensemble, score), = validate_ensembles(policies, {1: 0.5, 2: 0.4}, lh1.spec, dagger, tmp_path,
+                                                     num_workers=1)
+    assert members == [1, 2] and isinstance(ensemble, TCAEnsemble)
+    by_hand = evaluate_policy(TCAEnsemble([policies[1], policies[2]]), lh1.spec, [30_000, 30_001], num_envs=2,
+                              num_workers=1, progress=False).average_pa_success()
+    assert score == pytest.approx(by_hand)
+    triple = validate_ensembles(policies, {0: 0.2, 1: 0.5, 2: 0.4}, lh1.spec, dagger, tmp_path, num_workers=1)
+    assert [m for m, _, _ in triple] == [[1, 2], [1, 2, 0]]
+    for sizes, bad in (((2,), "val_top (0"), ((1,), "[1]"), ((2, 2), "[2, 2]"), ((4,), "[4]")):
+        with pytest.raises(ValueError, match=re.escape(f"val_ensemble_sizes must be distinct member counts from 2 "
+                                                       f"to val_top")) as e:
+            DAggerConfig(val_top=0 if bad.startswith("val_top") else 3, val_ensemble_sizes=sizes)
+        assert bad in str(e.value)
+
+
+def test_bc_stage_keeps_an_ensemble_that_validates_above_its_best_candidate_and_dappo_tunes_it(lh1, tmp_path,
+                                                                                              monkeypatch):
+    from mlflow.tracking import MlflowClient
+
+    from assets_defs.training import _dagger_metadata
+    from maptca.eval.cache import policy_digest
+    from maptca.policy.ensemble import TCAEnsemble
+    from maptca.tracking import Tracker
+    from maptca.train import stages
+    from maptca.train.dagger import DAggerConfig
+
+    # tiny policies validate alike: the ensemble's real score is lifted here so that the stage keeps it
+    real = stages.validate_ensembles
+    monkeypatch.setattr(stages, "validate_ensembles",
+                        lambda *a, **k: [(m, e, s + 1.0) for m, e, s in real(*a, **k)])
+    dagger = DAggerConfig(rounds=1, episodes=1, num_envs=1, val_episodes=1, val_top=2, val_more_episodes=1,
+                          val_ensemble_sizes=(2,))
+    tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
+    summary = stages.run_bc_stage(lh1.data, SIZES, BCConfig(epochs=2, batch_size=128, threads=1), 0.5,
+                                  tmp_path / "bc", tmp_path / "work", tracker, {},
+                                  stages.CheckpointEval(1, 10_000, num_envs=1), lh1.embedder, dagger=dagger)
+    again = summary["dagger_revalidated"]
+    order = sorted(again, key=lambda n: (-again[n], summary["dagger_candidates"].index(n)))
+    name = "ensemble of " + " + ".join(order)
+    assert summary["dagger_kept"] == name and list(summary["dagger_ensembles"]) == [name]
+    assert summary["dagger_ensembles"][name] > max(again.values())
+    saved, _ = load_policy(tmp_path / "bc" / stages.POLICY_FILE)
+    assert isinstance(saved, TCAEnsemble) and len(saved.members) == 2
+    ev = stages.CheckpointEval(1, 10_000, num_envs=1).run(saved, lh1.spec)
+    assert summary["eval"]["average_pa_success"] == ev.average_pa_success()   # the check ran the ensemble
+    run = MlflowClient(tracking_uri=tracker.uri).get_run(summary["mlflow_run_id"])
+    logged = run.data.metrics["dagger/val_ensemble_average_pa_success"]
+    assert logged == pytest.approx(summary["dagger_ensembles"][name])
+    assert _dagger_metadata(summary)["dagger_ensembles"].data == {name: round(summary["dagger_ensembles"][name], 3)}
+    # DA-PPO fine-tunes the ensemble: its warm-up iteration trains every member's critic side only, the next
+    # every member's actor too
+    before = {k: v.clone() for k, v in saved.state_dict().items()}
+    tuned = copy.deepcopy(saved)
+    cfg = dataclasses.replace(PPO, num_workers=1)
+    warm = {}
+    train_dappo(tuned, lh1.spec, lh1.samples, cfg, tmp_path / "ppo.pt", "ens",
+                on_iteration_end=lambda i: warm.update({k: v.clone() for k, v in tuned.state_dict().items()})
+                if i == 1 else None)
+    first = [k for k in _changed(before, warm) if k != "log_std"]
+    assert first and all(k.split(".", 2)[2].startswith(CRITIC) for k in first), first
+    assert {k.split(".")[1] for k in first if ".lh.critic." in k} == {"0", "1"}
+    full = _changed(warm, tuned.state_dict())
+    for i in ("0", "1"):
+        for group in ACTOR[:-1] + CRITIC:
+            assert any(k.startswith(f"members.{i}.{group}") for k in full), (i, group, full)
+    assert "log_std" in full and not any(k.endswith(FIXED_BUFFERS) for k in full)
+    assert policy_digest(tuned) != policy_digest(saved)

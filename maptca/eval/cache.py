@@ -24,6 +24,7 @@ import numpy as np
 from maptca.eval.rollout import EvalResult
 from maptca.host import host_tags
 from maptca.io_utils import atomic_write_text, files_digest
+from maptca.policy.ensemble import TCAEnsemble
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.scene import models_dir
@@ -43,8 +44,10 @@ def source_digest() -> str:
 
 
 def policy_digest(policy: TCAPolicy) -> str:
-    """sha256 of the policy's sizes and of every parameter and buffer (a saved and reloaded policy hashes the same)."""
-    digest = hashlib.sha256(json.dumps(policy.config.to_dict(), sort_keys=True).encode())
+    """sha256 of the policy's sizes and of every parameter and buffer (a saved and reloaded policy hashes the same),
+    and of an ensemble's combining rule (the same members combined otherwise act otherwise)."""
+    rule = {"combine": policy.combine} if isinstance(policy, TCAEnsemble) else {}
+    digest = hashlib.sha256(json.dumps({**policy.config.to_dict(), **rule}, sort_keys=True).encode())
     for name, tensor in sorted(policy.state_dict().items()):
         t = tensor.detach().to("cpu").contiguous()
         digest.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode() + t.numpy().tobytes())

@@ -14,6 +14,7 @@ import torch
 
 from maptca.host import host_tags
 from maptca.policy.config import TCAConfig
+from maptca.policy.ensemble import TCAEnsemble
 from maptca.policy.tca import TCAPolicy
 
 
@@ -57,24 +58,31 @@ def load_file(path: str | Path) -> dict[str, Any]:
                               "or truncated: delete it to start that training over") from None
 
 
-def policy_payload(policy: TCAPolicy, meta: dict[str, Any]) -> dict[str, Any]:
-    return {"format": FORMAT, "config": policy.config.to_dict(),
+def policy_payload(policy: TCAPolicy | TCAEnsemble, meta: dict[str, Any]) -> dict[str, Any]:
+    """The policy file's contents; an ensemble's also name its member count (its members share the config) and
+    how it combines their commands."""
+    members = ({"members": len(policy.members), "combine": policy.combine} if isinstance(policy, TCAEnsemble)
+               else {})
+    return {"format": FORMAT, "config": policy.config.to_dict(), **members,
             "state_dict": {k: v.detach().cpu() for k, v in policy.state_dict().items()}, "meta": meta}
 
 
-def save_policy(policy: TCAPolicy, path: str | Path, meta: dict[str, Any]) -> Path:
+def save_policy(policy: TCAPolicy | TCAEnsemble, path: str | Path, meta: dict[str, Any]) -> Path:
     return save_atomic(policy_payload(policy, meta), path)
 
 
-def load_policy(path: str | Path, device: str = "cpu") -> tuple[TCAPolicy, dict[str, Any]]:
-    """A saved policy (weights and context buffers) and its metadata."""
+def load_policy(path: str | Path, device: str = "cpu") -> tuple[TCAPolicy | TCAEnsemble, dict[str, Any]]:
+    """A saved policy or ensemble of policies (weights and context buffers) and its metadata."""
     payload = load_file(path)
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise CheckpointError(f"{str(path)!r} is not a TCA policy file of format {FORMAT!r} (found {found!r}): "
                               "rematerialize the checkpoint that wrote it")
     try:
-        policy = TCAPolicy(TCAConfig(**payload["config"]))
+        config = TCAConfig(**payload["config"])
+        members = payload.get("members")
+        policy = (TCAEnsemble([TCAPolicy(config) for _ in range(members)], payload["combine"])
+                  if members is not None else TCAPolicy(config))
         policy.load_state_dict(payload["state_dict"])
     except (TypeError, ValueError, RuntimeError, KeyError) as e:
         raise CheckpointError(f"policy file {str(path)!r} does not match this code's TCA policy "

@@ -70,9 +70,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from maptca.eval.rollout import best_on_validation, env_actions
+from maptca.eval.rollout import best_on_validation, env_actions, evaluate_policy
 from maptca.policy.action import PER_ARM
 from maptca.policy.features import CLOCK_SCALE, WindowBuffer, active_row, arm_rows, free_push, pushing_hand
+from maptca.policy.ensemble import COMBINE_RULES, TCAEnsemble
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.robot import ARMS
@@ -128,6 +129,10 @@ class DAggerConfig:
     # seeds), and the best on all of them is kept (0: the best on val_episodes)
     val_top: int = 0
     val_more_episodes: int = 75
+    # then, for each k here, the ensemble of the k best of those (`TCAEnsemble`: their commands averaged) runs the
+    # same scenes and is the checkpoint if it scores above the best single candidate (): none)
+    val_ensemble_sizes: tuple[int, ...] = ()
+    val_ensemble_combine: str = "mean"   # how they combine their commands (`TCAEnsemble`: "mean" or "medoid")
 
     def __post_init__(self):
         if self.rounds < 0:
@@ -139,6 +144,18 @@ class DAggerConfig:
             raise ValueError(f"DAggerConfig.val_top {self.val_top!r} needs validation scenes to rank the candidates "
                              f"and more to score the best on; got val_episodes {self.val_episodes!r}, "
                              f"val_more_episodes {self.val_more_episodes!r}")
+        if not isinstance(self.val_ensemble_sizes, (list, tuple)):
+            raise ValueError("DAggerConfig.val_ensemble_sizes must be a list or tuple; got "
+                             f"{self.val_ensemble_sizes!r}")
+        self.val_ensemble_sizes = tuple(self.val_ensemble_sizes)
+        bad = [k for k in self.val_ensemble_sizes if not (isinstance(k, int) and 2 <= k <= self.val_top)]
+        if bad or len(set(self.val_ensemble_sizes)) < len(self.val_ensemble_sizes):
+            raise ValueError(f"DAggerConfig.val_ensemble_sizes must be distinct member counts from 2 to val_top "
+                             f"({self.val_top!r}: the ensembles are of the re-validated candidates); got "
+                             f"{list(self.val_ensemble_sizes)!r}")
+        if self.val_ensemble_combine not in COMBINE_RULES:
+            raise ValueError(f"DAggerConfig.val_ensemble_combine must be one of {COMBINE_RULES}; got "
+                             f"{self.val_ensemble_combine!r}")
         for name in ("episodes", "num_envs", "stride", "demo_repeat"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DAggerConfig.{name} must be >= 1; got {getattr(self, name)!r}")
@@ -753,6 +770,34 @@ def revalidate_top(policies: Sequence[TCAPolicy], scores: Sequence[float], spec:
     log.info("DAgger re-validation (%d more scenes) of policies %s: %s; policy %d kept", m, top,
              " / ".join(f"{pooled[i]:.3f}" for i in top), best)
     return best, pooled
+
+
+def validate_ensembles(policies: Sequence[TCAPolicy], pooled: dict[int, float], spec: PolicyEnvSpec,
+                       dagger: DAggerConfig, cache_dir: Path | None = None, num_workers: int | None = None
+                       ) -> list[tuple[list[int], TCAEnsemble, float]]:
+    """For each of `dagger.val_ensemble_sizes` k, the ensemble of the k best re-validated candidates (`pooled`,
+    from `revalidate_top`: index -> score) and its score on the same scenes (the validation's and the more ones): a
+    list of (member indices, ensemble, score), the sizes that `pooled` has enough candidates for.
+
+    Why: two candidates of one task err on different scenes, and their averaged commands damp what either does
+    alone (lh4: 0.569 and 0.524 on 100 test scenes, the pair 0.620; docs/experiments.md, "Ensembles of
+    candidates"). The candidates' own scores include the 25 scenes they were picked on, so an ensemble has to
+    beat a score that runs high."""
+    ranked = sorted(pooled, key=lambda i: (-pooled[i], i))
+    seeds = list(dagger.val_seeds) + list(dagger.more_val_seeds)
+    out = []
+    for k in dagger.val_ensemble_sizes:
+        if k > len(ranked):
+            log.info("DAgger ensembles: %d re-validated candidates, too few for an ensemble of %d", len(ranked), k)
+            continue
+        members = ranked[:k]
+        ensemble = TCAEnsemble([policies[i] for i in members], dagger.val_ensemble_combine)
+        score = evaluate_policy(ensemble, spec, seeds, num_envs=dagger.num_envs, num_workers=num_workers,
+                                progress=False, cache_dir=cache_dir).average_pa_success()
+        log.info("DAgger ensemble of policies %s (%d scenes): %.3f, the best of them alone %.3f", members,
+                 len(seeds), score, pooled[members[0]])
+        out.append((members, ensemble, score))
+    return out
 
 
 def _round_corrections(policy: TCAPolicy, spec: PolicyEnvSpec, oracle: KeyposeOracle, dagger: DAggerConfig,

@@ -176,6 +176,13 @@ def collect_rollout(policy: TCAPolicy, venv: VectorEnv, seeds: list[int], steps:
                    episode_pa_success=out_pa, seconds=time.perf_counter() - t0)
 
 
+def _is_critic(name: str) -> bool:
+    """Whether a parameter (of a `TCAPolicy`, or of an ensemble's member: ``members.<i>.``) is the critic head's."""
+    if name.startswith("members."):
+        name = name.split(".", 2)[2]
+    return name.startswith("lh.critic.")
+
+
 def update(policy: TCAPolicy, opt: torch.optim.Optimizer, ro: Rollout, demos: Samples, config: DAPPOConfig,
            lam: float, generator: torch.Generator, critic_only: bool = False) -> dict[str, float]:
     """One DA-PPO update on a rollout: L = L_E (eq. 4) * vf_coef + L_D (eq. 5) - ent_coef * entropy
@@ -216,7 +223,7 @@ def update(policy: TCAPolicy, opt: torch.optim.Optimizer, ro: Rollout, demos: Sa
             loss.backward()
             if critic_only:   # only the critic head learns: the shared encoder stays as BC left it
                 for name, p in policy.named_parameters():
-                    if not name.startswith("lh.critic."):
+                    if not _is_critic(name):
                         p.grad = None
             torch.nn.utils.clip_grad_norm_([p for p in policy.parameters() if p.grad is not None],
                                            config.max_grad_norm)

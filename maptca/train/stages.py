@@ -29,7 +29,7 @@ from maptca.train.bc import BCConfig, BCResult, run_key, train_bc
 from maptca.train.build import build_policy, embed_plan
 from maptca.train.checkpoint import load_policy, save_policy
 from maptca.train.dagger import (Candidate, DAggerConfig, KeyposeOracle, fit_strokes, relabel_pushes, revalidate_top,
-                                 select_round, train_with_corrections)
+                                 select_round, train_with_corrections, validate_ensembles)
 from maptca.train.dappo import DAPPOConfig, train_dappo
 from maptca.train.demos import align_pushes, body_names, load_lh_demo, split_episodes, to_samples
 from maptca.viz.plots import plot_curves
@@ -210,7 +210,8 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     0 / 1 / 2: validation 0.747 / 0.76 / 0.689, test 0.751 / 0.80 / 0.707; docs/experiments.md).
 
     With `dagger.val_top`, the checkpoint is the best of that many best candidates on the validation scenes and
-    `dagger.val_more_episodes` more (`revalidate_top`)."""
+    `dagger.val_more_episodes` more (`revalidate_top`); with `dagger.val_ensemble_sizes` too, an ensemble of the
+    best of them (`validate_ensembles`, `TCAEnsemble`) where it scores higher on those scenes."""
     dagger = dagger or DAggerConfig()
     if extra_seeds and not dagger.val_episodes:
         raise ValueError(f"extra_seeds {list(extra_seeds)!r} need validation scenes to choose among the seeds; "
@@ -269,14 +270,22 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
         for i, score in enumerate(val_scores):   # step: the candidate's index (BC 0, then each chain's rounds)
             run({"dagger/val_average_pa_success": score,
                  **({"dagger/val_all_average_pa_success": pooled[i]} if i in pooled else {})}, i)
-        policy, result, kept_stage = policies[chosen], BCResult(history, resumed), owners[chosen]
+        policy, kept_name, ensembles = policies[chosen], candidates[chosen].name, {}
+        best = pooled.get(chosen)
+        for members, ensemble, score in validate_ensembles(policies, pooled, spec, dagger, evaluation.cache_dir):
+            name = "ensemble of " + " + ".join(candidates[i].name for i in members)
+            ensembles[name] = score
+            run({"dagger/val_ensemble_average_pa_success": score}, len(members))   # step: its member count
+            if score > best:   # the single candidate's on a tie
+                policy, kept_name, best, chosen = ensemble, name, score, members[0]
+        result, kept_stage = BCResult(history, resumed), owners[chosen]
         ev = evaluation.run(policy, spec)
         summary = {"method": "bc", "partition": data.partition, "final": result.final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "train_samples": kept_stage.train_samples,
                    "val_samples": kept_stage.val_samples, "dagger_candidates": [c.name for c in candidates],
                    "dagger_corrections": [c.corrections for c in candidates], "dagger_val_pa_success": val_scores,
                    "dagger_revalidated": {candidates[i].name: score for i, score in pooled.items()},
-                   "dagger_kept": candidates[chosen].name, "params": params,
+                   "dagger_ensembles": ensembles, "dagger_kept": kept_name, "params": params,
                    "mlflow_run_id": run.run_id, "resumed_from_epoch": result.resumed_from_epoch, "host": host_tags()}
         run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success(),
              "eval/sim_unstable_episodes": ev.unstable_episodes()},
