@@ -1470,9 +1470,9 @@ def test_an_ensemble_commands_the_mean_of_its_members_commands_and_saves_as_one_
         loaded, meta = load_policy(tmp_path / f"{combine}.pt")
         assert isinstance(loaded, TCAEnsemble) and len(loaded.members) == 3 and meta == {"method": "bc"}
         assert loaded.combine == combine and policy_digest(loaded) == policy_digest(policy)
-    assert policy_digest(medoid) != policy_digest(TCAEnsemble(medoid.members))   # a rule's episodes are its own
         with torch.no_grad():
             torch.testing.assert_close(loaded(s.va, s.progress, s.r_now)[0], policy(s.va, s.progress, s.r_now)[0])
+    assert policy_digest(medoid) != policy_digest(TCAEnsemble(medoid.members))   # a rule's episodes are its own
     with pytest.raises(ValueError, match="combine must be one of .*'median'"):
         TCAEnsemble(members, combine="median")
     save_policy(lh1.policy, tmp_path / "single.pt", {})
