@@ -1,12 +1,17 @@
-"""An ensemble of TCA policies of one LH task: the env command is the mean of the members' commands.
+"""An ensemble of TCA policies of one LH task: the env command combines the members' commands (their mean, or
+per arm the medoid member's).
 
 Why: a cloned policy's closed loop compounds its own errors, and two trainings of one task (another seed, another
 DAgger chain) err on different scenes. Averaging their commands keeps what they agree on and damps where one of
-them strays (lh4: BC 0.569 and its plain DAgger chain 0.524 on 100 test scenes, their two-member ensemble 0.620;
-docs/experiments.md, "Ensembles of candidates"). The members stay whole TCA policies (each its own VA and action
-normalisation, plan and demo buffers); the ensemble presents the interface of one (`TCAPolicy`'s forward, action
-normalisation and Gaussian), so the evaluation, the recordings and DA-PPO run it unchanged. Its Gaussian is over
-the first member's normalised actions, with its own learned log std (DA-PPO's exploration)."""
+them strays: lh4's BC policy (0.569 on 100 test scenes) and its plain DAgger chain (0.524) scored 0.620 as a
+pair. Where each member times a step its own way, the mean of two timings is neither, and the ensembles of the
+three best re-validated candidates scored under the best of them on lh2, lh3 and lh4 (docs/experiments.md,
+"Ensembles of candidates"): so the stage keeps one only where it validates higher (`validate_ensembles`).
+
+The members stay whole TCA policies (each its own VA and action normalisation, plan and demo buffers); the
+ensemble presents the interface of one (`TCAPolicy`'s forward, action normalisation and Gaussian), so the
+evaluation, the recordings and DA-PPO run it unchanged. Its Gaussian is over the first member's normalised
+actions, with its own learned log std (DA-PPO's exploration)."""
 
 from __future__ import annotations
 
@@ -59,8 +64,8 @@ class TCAEnsemble(nn.Module):
 
     def forward(self, va: torch.Tensor, progress: torch.Tensor | None = None, r_now: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """As `TCAPolicy.forward`: the mean of the members' env commands in the first member's normalised action
-        space (B, A), and the mean of their values (B,)."""
+        """As `TCAPolicy.forward`: the members' env commands combined (`combine`), in the first member's
+        normalised action space (B, A), and the mean of their values (B,)."""
         commands, values = [], []
         for m in self.members:
             mean, value = m(va, progress, r_now)

@@ -779,10 +779,11 @@ def validate_ensembles(policies: Sequence[TCAPolicy], pooled: dict[int, float], 
     from `revalidate_top`: index -> score) and its score on the same scenes (the validation's and the more ones): a
     list of (member indices, ensemble, score), the sizes that `pooled` has enough candidates for.
 
-    Why: two candidates of one task err on different scenes, and their averaged commands damp what either does
-    alone (lh4: 0.569 and 0.524 on 100 test scenes, the pair 0.620; docs/experiments.md, "Ensembles of
-    candidates"). The candidates' own scores include the 25 scenes they were picked on, so an ensemble has to
-    beat a score that runs high."""
+    Why: two candidates of one task err on different scenes, and their combined commands can damp what either
+    does alone (lh4: 0.569 and 0.524 on 100 test scenes, the pair 0.620), though not for the best three of a
+    whole stage, which each time a step their own way (docs/experiments.md, "Ensembles of candidates"). The
+    candidates' own scores include the 25 scenes they were picked on, so an ensemble has to beat a score that
+    runs high."""
     ranked = sorted(pooled, key=lambda i: (-pooled[i], i))
     seeds = list(dagger.val_seeds) + list(dagger.more_val_seeds)
     out = []
