@@ -46,11 +46,10 @@ class TCAEnsemble(nn.Module):
         self.combine = combine
         first = members[0].config.to_dict()
         for i, m in enumerate(members[1:], 1):
-            diff = {k: (v, first.get(k)) for k, v in m.config.to_dict().items() if first.get(k) != v}
-            if diff:
-                k, (v, v0) = next(iter(diff.items()))
-                raise ValueError(f"TCAEnsemble members must share one TCAConfig; member {i} has {k}={v!r} where "
-                                 f"member 0 has {v0!r}")
+            for k, v in m.config.to_dict().items():
+                if first.get(k) != v:
+                    raise ValueError(f"TCAEnsemble members must share one TCAConfig; member {i} has {k}={v!r} "
+                                     f"where member 0 has {first.get(k)!r}")
         self.members = nn.ModuleList(members)
         self.log_std = nn.Parameter(members[0].log_std.detach().clone())
 

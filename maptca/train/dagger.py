@@ -129,8 +129,8 @@ class DAggerConfig:
     # seeds), and the best on all of them is kept (0: the best on val_episodes)
     val_top: int = 0
     val_more_episodes: int = 75
-    # then, for each k here, the ensemble of the k best of those (`TCAEnsemble`: their commands averaged) runs the
-    # same scenes and is the checkpoint if it scores above the best single candidate (): none)
+    # then, for each k here, the ensemble of the k best of those (`TCAEnsemble`, its commands combined by
+    # val_ensemble_combine) runs the same scenes and is the checkpoint if it scores above the best single (): none)
     val_ensemble_sizes: tuple[int, ...] = ()
     val_ensemble_combine: str = "mean"   # how they combine their commands (`TCAEnsemble`: "mean" or "medoid")
 

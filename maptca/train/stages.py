@@ -277,6 +277,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
             ensembles[name] = score
             run({"dagger/val_ensemble_average_pa_success": score}, len(members))   # step: its member count
             if score > best:   # the single candidate's on a tie
+                # (chosen: the best member, whose seed's stage gives the summary's sample counts)
                 policy, kept_name, best, chosen = ensemble, name, score, members[0]
         result, kept_stage = BCResult(history, resumed), owners[chosen]
         ev = evaluation.run(policy, spec)
