@@ -571,6 +571,25 @@ def test_an_evaluation_cached_on_another_machine_is_a_miss(lh1, monkeypatch):
     assert cache.evaluation_key(lh1.policy, lh1.spec, seeds, True) != here
 
 
+def test_a_deterministic_evaluation_key_ignores_only_the_action_std(lh1):
+    """The mean does not read the Gaussian's std, so a policy whose std alone changed (BC's residual std, DA-PPO's
+    exploration scale) is the same deterministic evaluation; a sampled one, or any other weight, is another."""
+    import copy
+
+    import torch
+
+    from maptca.eval.cache import evaluation_key
+
+    seeds, wider = [20_000], copy.deepcopy(lh1.policy)
+    with torch.no_grad():
+        wider.log_std.add_(0.5)
+    assert evaluation_key(wider, lh1.spec, seeds, True) == evaluation_key(lh1.policy, lh1.spec, seeds, True)
+    assert evaluation_key(wider, lh1.spec, seeds, False) != evaluation_key(lh1.policy, lh1.spec, seeds, False)
+    with torch.no_grad():
+        next(p for n, p in wider.named_parameters() if n != "log_std").add_(1e-3)
+    assert evaluation_key(wider, lh1.spec, seeds, True) != evaluation_key(lh1.policy, lh1.spec, seeds, True)
+
+
 def test_traced_episodes_replay_the_evaluation_of_the_same_seeds(lh1):
     from maptca.eval.rollout import evaluate_policy, trace_episodes
 

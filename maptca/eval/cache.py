@@ -2,7 +2,7 @@
 never evaluated twice on the same episodes: `make run` evaluates MAP-TCA's DA-PPO checkpoint once, in its
 training asset's check, and ``eval_report`` reads that result when it asks for the same seeds.
 
-The key is a sha256 of the policy's weights and sizes, the env spec with its defaults resolved (task, objects,
+The key is a sha256 of the policy's weights (its action std only where the evaluation samples) and sizes, the env spec with its defaults resolved (task, objects,
 plan and reward, horizon), the seeds, the action mode (mean or sampled), the torch device type, the machine
 (`maptca.host.host_tags`: the CPU, the instruction set torch's kernels use, the numeric stack's versions, whose
 float results differ in the last bits, which a closed loop can turn into another outcome), and the source of the
@@ -43,12 +43,15 @@ def source_digest() -> str:
     return files_digest(files)
 
 
-def policy_digest(policy: TCAPolicy) -> str:
+def policy_digest(policy: TCAPolicy, with_std: bool = True) -> str:
     """sha256 of the policy's sizes and of every parameter and buffer (a saved and reloaded policy hashes the same),
-    and of an ensemble's combining rule (the same members combined otherwise act otherwise)."""
+    and of an ensemble's combining rule (the same members combined otherwise act otherwise). Without `with_std`
+    the Gaussian's log std (the policy's and an ensemble's members') is left out: the mean does not read it."""
     rule = {"combine": policy.combine} if isinstance(policy, TCAEnsemble) else {}
     digest = hashlib.sha256(json.dumps({**policy.config.to_dict(), **rule}, sort_keys=True).encode())
     for name, tensor in sorted(policy.state_dict().items()):
+        if not with_std and name.split(".")[-1] == "log_std":
+            continue
         t = tensor.detach().to("cpu").contiguous()
         digest.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode() + t.numpy().tobytes())
     return digest.hexdigest()
@@ -56,7 +59,9 @@ def policy_digest(policy: TCAPolicy) -> str:
 
 def evaluation_key(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int], deterministic: bool) -> str:
     device = next(policy.parameters()).device.type
-    blob = json.dumps({"policy": policy_digest(policy), "spec": asdict(spec.resolved()),
+    # a deterministic evaluation runs the Gaussian's mean, so its std is not in the key: BC's final std (set from
+    # its residuals after training) or DA-PPO's exploration scale do not make an evaluated policy a new one
+    blob = json.dumps({"policy": policy_digest(policy, with_std=not deterministic), "spec": asdict(spec.resolved()),
                        "seeds": [int(s) for s in seeds], "deterministic": deterministic, "device": device,
                        "host": host_tags(), "source": source_digest()}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:32]
