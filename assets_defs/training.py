@@ -244,7 +244,8 @@ def training_metadata(summary: dict, out: Path) -> dict:
         **(_dagger_metadata(summary) if summary.get("dagger_val_pa_success") else {}),
         **({"val_pa_success": MetadataValue.json({k: round(v, 3) for k, v in summary["val_pa_success"].items()}),
             "val_gain": MetadataValue.json({k: round(v, 4) for k, v in summary["val_gain"].items()}),
-            "kept": summary["kept"]} if summary.get("val_pa_success") else {}),
+            "kept": summary["kept"], "finetuned_policy": MetadataValue.path(str(out / summary["finetuned_policy"]))}
+           if summary.get("val_pa_success") else {}),
         "training_curves": MetadataValue.md(f"![curves](data:image/png;base64,{base64.b64encode(png).decode()})"),
     }
 

@@ -1294,10 +1294,11 @@ def test_paired_gain_is_the_mean_per_scene_difference_and_its_standard_error():
 def test_dappo_stage_keeps_bcs_policy_when_the_fine_tuned_one_validates_no_better(dagger_runs, lh1, tmp_path):
     from mlflow.tracking import MlflowClient
 
+    from assets_defs.training import training_metadata
     from maptca.eval.rollout import evaluate_policy
     from maptca.tracking import Tracker
     from maptca.train.checkpoint import load_file, load_policy, save_policy
-    from maptca.train.stages import POLICY_FILE, STATE_FILE, CheckpointEval, run_dappo_stage
+    from maptca.train.stages import FINETUNED_FILE, POLICY_FILE, STATE_FILE, CheckpointEval, run_dappo_stage
 
     bc = dagger_runs.full   # a policy that reaches the lifts: DA-PPO can move its validation score either way
     bc_dir = tmp_path / "bc"
@@ -1322,6 +1323,13 @@ def test_dappo_stage_keeps_bcs_policy_when_the_fine_tuned_one_validates_no_bette
     saved, meta = load_policy(tmp_path / "out" / POLICY_FILE)
     assert meta["method"] == "dappo"
     assert not _changed(saved.state_dict(), (bc if summary["kept"] == "bc" else tuned).state_dict())
+    # the fine-tuned policy stays on disk where BC's is the checkpoint, and the summary names its file
+    assert (tmp_path / "out" / FINETUNED_FILE).exists() == (summary["kept"] == "bc")
+    finetuned, _ = load_policy(tmp_path / "out" / summary["finetuned_policy"])
+    assert not _changed(finetuned.state_dict(), tuned.state_dict())
+    shown = training_metadata(summary, tmp_path / "out")   # the asset's Dagster metadata points at it
+    assert shown["kept"] == summary["kept"]
+    assert shown["finetuned_policy"].path == str(tmp_path / "out" / summary["finetuned_policy"])
     run = MlflowClient(tracking_uri=tracker.uri).get_run(summary["mlflow_run_id"])
     assert run.data.metrics["val/average_pa_success_bc"] == pytest.approx(by_hand["bc"])
     assert run.data.metrics["val/average_pa_success"] == pytest.approx(by_hand["dappo"])
@@ -1329,9 +1337,12 @@ def test_dappo_stage_keeps_bcs_policy_when_the_fine_tuned_one_validates_no_bette
     anygain = run_dappo_stage(lh1.data, bc_dir, cfg, tmp_path / "out3", tmp_path / "work", tracker, {},
                               CheckpointEval(1, 20_000, num_envs=1, num_workers=1), validation=validation, val_margin=0)
     assert anygain["kept"] == ("dappo" if gain > 0 else "bc") and anygain["val_gain"]["margin"] == 0
+    assert not _changed(load_policy(tmp_path / "out3" / anygain["finetuned_policy"])[0].state_dict(),
+                        tuned.state_dict())
     without = run_dappo_stage(lh1.data, bc_dir, cfg, tmp_path / "out2", tmp_path / "work", tracker, {},
                               CheckpointEval(1, 20_000, num_envs=1, num_workers=1))
     assert without["kept"] == "dappo" and without["val_pa_success"] == {}
+    assert without["finetuned_policy"] == POLICY_FILE and not (tmp_path / "out2" / FINETUNED_FILE).exists()
     assert not _changed(load_policy(tmp_path / "out2" / POLICY_FILE)[0].state_dict(), tuned.state_dict())
 
 

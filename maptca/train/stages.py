@@ -37,6 +37,8 @@ from maptca.viz.plots import plot_curves
 log = logging.getLogger(__name__)
 
 POLICY_FILE, METRICS_FILE, CURVES_FILE = "policy.pt", "metrics.json", "curves.png"
+# DA-PPO's fine-tuned policy where the validation kept BC's as the checkpoint: still there to evaluate or compare
+FINETUNED_FILE = "finetuned_policy.pt"
 STATE_FILE, MLFLOW_RUN_FILE = "training_state.pt", "mlflow_run_id"
 
 
@@ -315,7 +317,7 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
     evaluation's spread either way, and a gain within the validation's noise is as likely a loss on other
     scenes. lh1 in the graph of 7097ff0: DA-PPO validated 0.915 against 0.905 (a gain of 0.4 standard errors)
     and scored 0.905 against BC's 0.935 on the test scenes. The training is kept either way (its curves, its
-    state)."""
+    state, and the fine-tuned policy in `FINETUNED_FILE` where BC's is the checkpoint)."""
     policy, meta = load_policy(bc_dir / POLICY_FILE, config.device)
     if meta.get("horizon") != data.horizon:
         raise ValueError(f"the BC policy in {bc_dir} was trained for horizon {meta.get('horizon')}, this run uses "
@@ -333,7 +335,7 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
         (work_dir / MLFLOW_RUN_FILE).write_text(f"{key} {run.run_id}")
         result = train_dappo(policy, spec, demos, config, work_dir / STATE_FILE, key, metrics=run,
                              on_iteration_end=on_iteration_end)
-        kept, val_scores, val_gain = "dappo", {}, {}
+        kept, val_scores, val_gain, finetuned = "dappo", {}, {}, policy
         if validation is not None and validation.episodes:
             bc_policy, _ = load_policy(bc_dir / POLICY_FILE, config.device)
             results = [validation.run(p, spec) for p in (bc_policy, policy)]
@@ -351,7 +353,8 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
         final = result.history[-1] if result.history else {}
         summary = {"method": "dappo", "partition": data.partition, "final": final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "global_step": result.global_step,
-                   "val_pa_success": val_scores, "val_gain": val_gain, "kept": kept, "params": params,
+                   "val_pa_success": val_scores, "val_gain": val_gain, "kept": kept,
+                   "finetuned_policy": POLICY_FILE if kept == "dappo" else FINETUNED_FILE, "params": params,
                    "mlflow_run_id": run.run_id, "host": host_tags(),
                    "resumed_from_iteration": result.resumed_from_iteration}
         run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success(),
@@ -359,11 +362,15 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
             result.global_step)
         with atomic_dir(out_dir) as tmp:
             save_policy(policy, tmp / POLICY_FILE, {**meta, "method": "dappo"})
+            if kept == "bc":
+                save_policy(finetuned, tmp / FINETUNED_FILE, {**meta, "method": "dappo"})
             (tmp / METRICS_FILE).write_text(json.dumps(summary, indent=1))
             plot_curves(result.history, "global_step", ["charts/episodic_return", "charts/pa_success",
                                                          "losses/value_loss", "losses/demo_loss",
                                                          "losses/policy_loss"], tmp / CURVES_FILE,
                         f"DA-PPO, {run_name} {data.partition}")
         run.log_artifact(out_dir / POLICY_FILE, "checkpoint")
+        if kept == "bc":
+            run.log_artifact(out_dir / FINETUNED_FILE, "checkpoint")
         run.log_artifact(out_dir / CURVES_FILE, "plots")
     return summary
