@@ -2,12 +2,12 @@
 never evaluated twice on the same episodes: `make run` evaluates MAP-TCA's DA-PPO checkpoint once, in its
 training asset's check, and ``eval_report`` reads that result when it asks for the same seeds.
 
-The key is a sha256 of the policy's weights (its action std only where the evaluation samples) and sizes, the env spec with its defaults resolved (task, objects,
-plan and reward, horizon), the seeds, the action mode (mean or sampled), the torch device type, the machine
-(`maptca.host.host_tags`: the CPU, the instruction set torch's kernels use, the numeric stack's versions, whose
-float results differ in the last bits, which a closed loop can turn into another outcome), and the source of the
-whole ``maptca`` package plus the robot models: any code change is a miss, never a stale hit, and a cache copied
-to another machine is evaluated again there.
+The key is a sha256 of the policy's weights (its action std only where the evaluation samples) and sizes, the
+env spec with its defaults resolved (task, objects, plan and reward, horizon), the seeds, the action mode (mean
+or sampled), the torch device type, the machine (`maptca.host.host_tags`: the CPU, the instruction set torch's
+kernels use, the numeric stack's versions, whose float results differ in the last bits, which a closed loop can
+turn into another outcome), and the source of the whole ``maptca`` package plus the robot models: any code
+change is a miss, never a stale hit, and a cache copied to another machine is evaluated again there.
 """
 
 from __future__ import annotations
@@ -61,7 +61,8 @@ def evaluation_key(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int],
     device = next(policy.parameters()).device.type
     # a deterministic evaluation runs the Gaussian's mean, so its std is not in the key: BC's final std (set from
     # its residuals after training) or DA-PPO's exploration scale do not make an evaluated policy a new one
-    blob = json.dumps({"policy": policy_digest(policy, with_std=not deterministic), "spec": asdict(spec.resolved()),
+    weights = policy_digest(policy, with_std=not deterministic)
+    blob = json.dumps({"policy": weights, "spec": asdict(spec.resolved()),
                        "seeds": [int(s) for s in seeds], "deterministic": deterministic, "device": device,
                        "host": host_tags(), "source": source_digest()}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:32]
