@@ -114,8 +114,8 @@ class BCCheckpointConfig(_TrainingConfig):
                                           "dagger_val_top best candidates")
     dagger_val_ensembles: list[int] = Field(default=[], description="member counts k (2 to dagger_val_top): the "
                                             "ensemble of the k best re-validated candidates (their commands "
-                                            "combined: dagger_val_ensemble_combine) runs the same scenes, and is the checkpoint if it scores "
-                                            "above the best single candidate")
+                                            "combined: dagger_val_ensemble_combine) runs the same scenes, and "
+                                            "is the checkpoint if it scores above the best single candidate")
     dagger_val_ensemble_combine: Literal["mean", "medoid"] = Field(
         default="mean", description="how an ensemble combines its members' commands: their mean, or per arm the "
         "command of the member nearest the others (\"medoid\")")

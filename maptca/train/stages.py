@@ -335,7 +335,7 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
         (work_dir / MLFLOW_RUN_FILE).write_text(f"{key} {run.run_id}")
         result = train_dappo(policy, spec, demos, config, work_dir / STATE_FILE, key, metrics=run,
                              on_iteration_end=on_iteration_end)
-        kept, val_scores, val_gain, finetuned = "dappo", {}, {}, policy
+        checkpoint, kept, val_scores, val_gain = policy, "dappo", {}, {}   # policy: the fine-tuned one
         if validation is not None and validation.episodes:
             bc_policy, _ = load_policy(bc_dir / POLICY_FILE, config.device)
             results = [validation.run(p, spec) for p in (bc_policy, policy)]
@@ -343,34 +343,34 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
             gain, se = paired_gain(*results)
             val_gain = {"gain": gain, "se": se, "margin": val_margin}
             if not gain > val_margin * se:   # BC's on a tie too
-                policy, kept = bc_policy, "bc"
+                checkpoint, kept = bc_policy, "bc"
             run({"val/average_pa_success_bc": val_scores["bc"], "val/average_pa_success": val_scores["dappo"],
                  "val/gain_se": se}, result.global_step)
             log.info("DA-PPO validation (%d scenes): BC %.3f, DA-PPO %.3f (gain %.3f, standard error %.3f, "
                      "margin %.1f); %s kept", validation.episodes, val_scores["bc"], val_scores["dappo"], gain, se,
                      val_margin, kept)
-        ev = evaluation.run(policy, spec)
+        ev = evaluation.run(checkpoint, spec)
+        finetuned_file = FINETUNED_FILE if kept == "bc" else POLICY_FILE   # its own file beside BC's, or the checkpoint
+        policy_files = {POLICY_FILE: checkpoint, finetuned_file: policy}
         final = result.history[-1] if result.history else {}
         summary = {"method": "dappo", "partition": data.partition, "final": final, "history": result.history,
                    "eval": _eval_summary(ev), "horizon": data.horizon, "global_step": result.global_step,
                    "val_pa_success": val_scores, "val_gain": val_gain, "kept": kept,
-                   "finetuned_policy": POLICY_FILE if kept == "dappo" else FINETUNED_FILE, "params": params,
+                   "finetuned_policy": finetuned_file, "params": params,
                    "mlflow_run_id": run.run_id, "host": host_tags(),
                    "resumed_from_iteration": result.resumed_from_iteration}
         run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success(),
              "eval/sim_unstable_episodes": ev.unstable_episodes()},
             result.global_step)
         with atomic_dir(out_dir) as tmp:
-            save_policy(policy, tmp / POLICY_FILE, {**meta, "method": "dappo"})
-            if kept == "bc":
-                save_policy(finetuned, tmp / FINETUNED_FILE, {**meta, "method": "dappo"})
+            for name, saved in policy_files.items():
+                save_policy(saved, tmp / name, {**meta, "method": "dappo"})
             (tmp / METRICS_FILE).write_text(json.dumps(summary, indent=1))
             plot_curves(result.history, "global_step", ["charts/episodic_return", "charts/pa_success",
                                                          "losses/value_loss", "losses/demo_loss",
                                                          "losses/policy_loss"], tmp / CURVES_FILE,
                         f"DA-PPO, {run_name} {data.partition}")
-        run.log_artifact(out_dir / POLICY_FILE, "checkpoint")
-        if kept == "bc":
-            run.log_artifact(out_dir / FINETUNED_FILE, "checkpoint")
+        for name in policy_files:
+            run.log_artifact(out_dir / name, "checkpoint")
         run.log_artifact(out_dir / CURVES_FILE, "plots")
     return summary
