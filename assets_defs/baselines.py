@@ -84,12 +84,13 @@ def _train_baseline(context: AssetExecutionContext, config: BaselineCheckpointCo
                               checkpoint_eval(config.bc, storage), Embedder(),
                               on_epoch_end=lambda e: context.log.info(f"{method} BC epoch {e}/{epochs}"),
                               run_name=f"{asset_name}/bc", dagger=dagger_settings(config.bc),
-                              extra_seeds=config.bc.extra_seeds)
+                              extra_seeds=config.bc.extra_seeds, code_version=BASELINE_CODE_VERSION)
     summary = run_dappo_stage(data, bc_out, ppo_settings(config.dappo), out,
                               storage.path("work", asset_name, task, "dappo"), tracker,
                               training_tags(context, method, BASELINE_CODE_VERSION),
                               checkpoint_eval(config.dappo, storage), run_name=asset_name,
                               validation=dappo_validation(config.dappo, storage), val_margin=config.dappo.val_margin,
+                              code_version=BASELINE_CODE_VERSION,
                               on_iteration_end=lambda i: context.log.info(
                                   f"{method} DA-PPO iteration {i}/{config.dappo.iterations}"))
     context.log.info(f"{method} {task}: BC PA success {bc_summary['eval']['average_pa_success']:.2f}, "

@@ -19,11 +19,13 @@ from assets_defs.planner import _load_reply, lh_plan, r_llm
 from assets_defs.resources import Storage
 from maptca.sim.tasks import variant
 
+# what each training asset calls; the versions count what these import too (`code_version_of`)
 POLICY_MODULES = ("maptca.policy.tca", "maptca.policy.ensemble", "maptca.policy.config", "maptca.policy.features",
                   "maptca.policy.action", "maptca.policy.runtime", "maptca.train.demos", "maptca.train.build",
                   "maptca.train.losses", "maptca.train.checkpoint", "maptca.train.stages", "maptca.eval.rollout",
                   "maptca.tracking")
-BC_MODULES = (*POLICY_MODULES, "maptca.train.bc", "maptca.train.dagger", "maptca.sim.vector")
+BC_MODULES = (*POLICY_MODULES, "maptca.train.bc", "maptca.train.dagger", "maptca.train.oracle",
+              "maptca.train.selection", "maptca.sim.vector")
 DAPPO_MODULES = (*POLICY_MODULES, "maptca.train.dappo", "maptca.sim.vector")
 BC_CODE_VERSION = code_version_of(*BC_MODULES)
 DAPPO_CODE_VERSION = code_version_of(*DAPPO_MODULES)
@@ -280,7 +282,8 @@ def bc_checkpoint(context: AssetExecutionContext, config: BCCheckpointConfig, st
                            storage.tracker(partition), training_tags(context, "MAP-TCA/bc", BC_CODE_VERSION),
                            checkpoint_eval(config, storage), Embedder(),
                            on_epoch_end=lambda e: context.log.info(f"BC epoch {e}/{epochs}"),
-                           dagger=dagger_settings(config), extra_seeds=config.extra_seeds)
+                           dagger=dagger_settings(config), extra_seeds=config.extra_seeds,
+                           code_version=BC_CODE_VERSION)
     context.log.info(f"BC {partition}: val loss {summary['final']['losses/bc_val_loss']:.4f}, "
                      f"PA success {summary['eval']['average_pa_success']:.2f}")
     return MaterializeResult(metadata=training_metadata(summary, out))
@@ -304,7 +307,8 @@ def dappo_checkpoint(context: AssetExecutionContext, config: DAPPOCheckpointConf
                               storage.tracker(partition), training_tags(context, "MAP-TCA", DAPPO_CODE_VERSION),
                               checkpoint_eval(config, storage),
                               on_iteration_end=lambda i: context.log.info(f"DA-PPO iteration {i}/{config.iterations}"),
-                              validation=dappo_validation(config, storage), val_margin=config.val_margin)
+                              validation=dappo_validation(config, storage), val_margin=config.val_margin,
+                              code_version=DAPPO_CODE_VERSION)
     context.log.info(f"DA-PPO {partition}: PA success {summary['eval']['average_pa_success']:.2f}")
     return MaterializeResult(metadata=training_metadata(summary, out))
 

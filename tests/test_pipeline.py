@@ -123,6 +123,34 @@ def test_code_version_tracks_sources():
         code_version_of("maptca.sim.scene", extra_files=["nothing_here/*.xml"])
 
 
+def test_a_code_version_counts_the_modules_its_modules_import_through_others(tmp_path, monkeypatch):
+    from assets_defs import code_version
+    from assets_defs.code_version import module_closure
+
+    # the training assets' versions follow DAgger's rollouts into the simulation and the inference they run
+    closure = module_closure("maptca.train.stages")
+    assert {"maptca.train.oracle", "maptca.train.selection", "maptca.sim.env", "maptca.sim.task_space",
+            "maptca.policy.inference"} <= closure
+    assert not any(m.startswith(("dagster", "torch", "assets_defs")) for m in closure)   # its own package only
+    # a package of three modules: a imports b in a function, b imports c's attribute; d is imported by no one
+    pkg = tmp_path / "cvpkg"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "a.py").write_text("def f():\n    from cvpkg.sub import b\n    return b\n")
+    (pkg / "sub" / "b.py").write_text("import os\nfrom cvpkg.c import VALUE\n")
+    (pkg / "c.py").write_text("VALUE = 1\n")
+    (pkg / "d.py").write_text("X = 0\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert module_closure("cvpkg.a") == {"cvpkg.a", "cvpkg.sub.b", "cvpkg.c"}
+    before = code_version_of("cvpkg.a")
+    (pkg / "d.py").write_text("X = 1\n")
+    assert code_version_of("cvpkg.a") == before   # not imported: not counted
+    (pkg / "c.py").write_text("VALUE = 2\n")
+    assert code_version_of("cvpkg.a") != before   # two imports away
+    (pkg / "sub" / "b.py").write_text("import os\nfrom cvpkg.c import VALUE\nfrom cvpkg import d\n")
+    code_version.imported_modules.cache_clear()    # (read once per process: the assets' versions are fixed)
+    assert module_closure("cvpkg.a") == {"cvpkg.a", "cvpkg.sub.b", "cvpkg.c", "cvpkg.d"}
+
+
 @pytest.mark.parametrize("partition", ["lh1", "lh1_unseen"])
 def test_scene_materializes(tmp_path, partition):
     storage = Storage(root=str(tmp_path / "out"))

@@ -423,6 +423,41 @@ def test_dappo_resumed_after_an_interruption_equals_the_uninterrupted_run(dappo_
     _assert_same_state(dappo_runs.resumed.state_dict(), dappo_runs.full.state_dict())
 
 
+def test_a_stage_reuses_its_trainings_only_for_the_same_code(lh1, dagger_runs, tmp_path):
+    """A rerun of a stage with the code unchanged reuses its finished training; the asset's code version is in
+    the run keys, so a training by other code (a changed loss, say) is not taken for this code's."""
+    from maptca.tracking import Tracker
+    from maptca.train.checkpoint import save_policy
+    from maptca.train.stages import POLICY_FILE, CheckpointEval, run_bc_stage, run_dappo_stage
+
+    tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
+    check = CheckpointEval(1, 20_000, num_envs=1, num_workers=1)
+    cfg = BCConfig(epochs=2, batch_size=128, threads=1)
+
+    def bc(code_version: str) -> list[int]:
+        trained: list[int] = []
+        run_bc_stage(lh1.data, SIZES, cfg, 0.5, tmp_path / "bc_out", tmp_path / "bc_work", tracker, {}, check,
+                     lh1.embedder, on_epoch_end=trained.append, code_version=code_version)
+        return trained
+
+    assert bc("code-a") == [1, 2]
+    assert bc("code-a") == []          # reused: nothing trained
+    assert bc("code-b") == [1, 2]      # other code: trained again
+    bc_dir = tmp_path / "bc"
+    save_policy(dagger_runs.full, bc_dir / POLICY_FILE, {"partition": "lh1", "horizon": lh1.data.horizon,
+                                                         "method": "bc"})
+    ppo = dataclasses.replace(PPO, iterations=1, critic_warmup=0, num_workers=1)
+
+    def dappo(code_version: str) -> list[int]:
+        trained: list[int] = []
+        run_dappo_stage(lh1.data, bc_dir, ppo, tmp_path / "ppo_out", tmp_path / "ppo_work", tracker, {}, check,
+                        on_iteration_end=trained.append, code_version=code_version)
+        return trained
+
+    assert dappo("code-a") == [1]
+    assert dappo("code-a") == []
+    assert dappo("code-b") == [1]
+
 # --- the BC stage's MLflow run ----------------------------------------------------------------------------------
 def test_bc_stage_mlflow_run_has_metrics_tags_and_checkpoint(lh1, tmp_path):
     from dagster import AssetKey
@@ -647,7 +682,7 @@ def test_an_episode_cut_by_an_unstable_simulation_is_counted_and_kept_in_the_cac
 # --- DAgger with the keypose oracle -----------------------------------------------------------------------------
 def _oracle(lh1, kind: str = "plain"):
     from maptca.planner.reward import to_pa_steps
-    from maptca.train.dagger import KeyposeOracle
+    from maptca.train.oracle import KeyposeOracle
     from maptca.train.demos import body_names
 
     steps = to_pa_steps(lh1.data.reply)
@@ -656,7 +691,7 @@ def _oracle(lh1, kind: str = "plain"):
 
 def test_keypose_oracle_gives_back_the_demos_rest_pose_and_opens_where_the_demos_opened(lh1):
     from maptca.policy.features import active_row
-    from maptca.train.dagger import ORACLE_PAS
+    from maptca.train.oracle import ORACLE_PAS
 
     steps, oracle = _oracle(lh1)
     assert sorted(oracle.labels) == [i for i, s in enumerate(steps) if s.pa in ORACLE_PAS]
@@ -749,7 +784,7 @@ def test_keypose_oracle_labels_a_grasp_with_the_demos_mean_trajectory_relative_t
 
 
 def test_a_placement_is_the_least_squares_fit_of_where_an_object_rests_on_where_the_others_lie():
-    from maptca.train.dagger import PLACE_MIN_EXPLAINED, Placement
+    from maptca.train.oracle import PLACE_MIN_EXPLAINED, Placement
 
     rng = np.random.default_rng(0)
     frames, origins = [], []
@@ -774,7 +809,7 @@ def test_a_placement_is_the_least_squares_fit_of_where_an_object_rests_on_where_
 
 def test_a_placing_oracle_sends_the_hand_where_the_object_is_to_rest_plus_its_offset_in_the_hand(lh1):
     from maptca.policy.features import active_row
-    from maptca.train.dagger import Placement
+    from maptca.train.oracle import Placement
     from maptca.train.demos import body_names
 
     steps, placing = _oracle(lh1, "place")
@@ -818,7 +853,7 @@ def test_a_placing_oracle_fits_where_an_object_rests_on_the_last_frame_that_show
     """With hide_pushed a demo can end on frames that hide the placed objects (lh4's tray push is its last step):
     the placement is fitted on the last frame that shows them, as if the hidden tail were not there."""
     from maptca.planner.reward import to_pa_steps
-    from maptca.train.dagger import KeyposeOracle
+    from maptca.train.oracle import KeyposeOracle
     from maptca.train.demos import body_names
 
     steps, placing = _oracle(lh1, "place")
@@ -862,10 +897,10 @@ def test_the_policy_env_reports_each_hands_grasp_site_for_the_oracle(lh1):
 def test_a_placing_chain_that_places_nothing_is_the_plain_chain(dagger_runs, lh1, monkeypatch):
     from dataclasses import replace
 
-    import maptca.train.dagger as dagger_module
+    import maptca.train.oracle as oracle_module
     from maptca.train.dagger import train_with_corrections
 
-    monkeypatch.setattr(dagger_module, "PLACE_MIN_EXPLAINED", 1.5)   # no fit explains that much: nothing placed
+    monkeypatch.setattr(oracle_module, "PLACE_MIN_EXPLAINED", 1.5)   # no fit explains that much: nothing placed
     _, unplaced = _oracle(lh1, "place")
     assert unplaced.identity == dagger_runs.oracle.identity and unplaced.kind == "place"
     dagger = replace(dagger_runs.dagger, stall_factors=(1.5,), oracles=("plain", "place"))
@@ -880,7 +915,7 @@ def test_a_placing_chain_that_places_nothing_is_the_plain_chain(dagger_runs, lh1
 
 def test_keypose_oracle_labels_a_push_with_the_demos_mean_trajectory_as_far_into_the_step(lh1):
     from maptca.policy.features import active_row
-    from maptca.train.dagger import KeyposeOracle
+    from maptca.train.oracle import KeyposeOracle
     from maptca.train.demos import body_names
 
     steps, plain = _oracle(lh1)
@@ -1096,7 +1131,7 @@ def test_dagger_keeps_the_round_whose_policy_does_best_on_the_validation_scenes(
     from dataclasses import replace
 
     from maptca.eval.rollout import evaluate_policy
-    from maptca.train.dagger import select_round
+    from maptca.train.selection import select_round
 
     untrained = build_policy(lh1.episodes, lh1.data.reply, embed_plan(lh1.data.reply, lh1.data.objects,
                                                                       lh1.embedder), SIZES, seed=0)
@@ -1116,7 +1151,8 @@ def test_the_best_candidates_run_more_validation_scenes_and_the_best_on_all_of_t
     from dataclasses import replace
 
     from maptca.eval.rollout import evaluate_policy
-    from maptca.train.dagger import DAggerConfig, revalidate_top
+    from maptca.train.dagger import DAggerConfig
+    from maptca.train.selection import revalidate_top
 
     untrained = build_policy(lh1.episodes, lh1.data.reply, embed_plan(lh1.data.reply, lh1.data.objects,
                                                                       lh1.embedder), SIZES, seed=0)
@@ -1352,7 +1388,7 @@ def test_a_push_stroke_is_fitted_on_the_fists_drive_and_labels_the_push_from_whe
     it at the push height; to the approach from behind it at another height; straight up from in front of it; over
     to behind it once up."""
     from maptca.sim.plans import PAStep
-    from maptca.train.dagger import PUSH_LEAD, PUSH_TOL, KeyposeOracle, PushStroke, StepLabel
+    from maptca.train.oracle import PUSH_LEAD, PUSH_TOL, KeyposeOracle, PushStroke, StepLabel
 
     def demo(start, bump):
         """One body (VA: 7 + time + 2 clocks); 6 frames with the hand open (the body bumped by `bump` a frame), 4
@@ -1418,7 +1454,7 @@ def test_the_demos_push_frames_are_relabelled_with_the_strokes_label_from_the_ha
     entries; other frames and the other arm keep theirs."""
     from maptca.policy.features import pushing_hand
     from maptca.sim.plans import PAStep
-    from maptca.train.dagger import PushStroke, fit_strokes, relabel_pushes
+    from maptca.train.oracle import PushStroke, fit_strokes, relabel_pushes
     from maptca.train.demos import DemoEpisode
 
     T = 30
@@ -1533,7 +1569,8 @@ def test_the_ensembles_of_the_best_re_validated_candidates_are_scored_on_the_sam
 
     from maptca.eval.rollout import evaluate_policy
     from maptca.policy.ensemble import TCAEnsemble
-    from maptca.train.dagger import DAggerConfig, validate_ensembles
+    from maptca.train.dagger import DAggerConfig
+    from maptca.train.selection import validate_ensembles
 
     policies = [lh1.policy, dagger_runs.full, _shifted(dagger_runs.full, 0.05)]
     dagger = replace(dagger_runs.dagger, val_episodes=1, val_seed0=30_000, val_top=3, val_more_episodes=1,
@@ -1549,8 +1586,8 @@ def test_the_ensembles_of_the_best_re_validated_candidates_are_scored_on_the_sam
     triple = validate_ensembles(policies, {0: 0.2, 1: 0.5, 2: 0.4}, lh1.spec, dagger, tmp_path, num_workers=1)
     assert [m for m, _, _ in triple] == [[1, 2], [1, 2, 0]]
     for sizes, bad in (((2,), "val_top (0"), ((1,), "[1]"), ((2, 2), "[2, 2]"), ((4,), "[4]")):
-        with pytest.raises(ValueError, match=re.escape(f"val_ensemble_sizes must be distinct member counts from 2 "
-                                                       f"to val_top")) as e:
+        with pytest.raises(ValueError, match=re.escape("val_ensemble_sizes must be distinct member counts from 2 "
+                                                       "to val_top")) as e:
             DAggerConfig(val_top=0 if bad.startswith("val_top") else 3, val_ensemble_sizes=sizes)
         assert bad in str(e.value)
 

@@ -79,7 +79,7 @@ def va_options(config) -> dict:
 class PolicyEnv(gym.Env):
     """Observations: ``va`` (F,), ``progress`` (max_plan_steps, 3), ``r_now`` (1,), and ``hands`` (2, 3), each
     hand's grasp-site position, which the policy does not read (the DAgger oracle does: where an object sits in
-    the hand, `maptca.train.dagger.Placement`); reward R_LLM; ``info``
+    the hand, `maptca.train.oracle.Placement`); reward R_LLM; ``info``
     keeps only ``pa_done`` and, on the step where MuJoCo reported an unstable simulation (the episode is cut
     there, `BimanualEnv.step`), ``sim_unstable`` (small, as it crosses process pipes every step)."""
 

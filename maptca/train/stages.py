@@ -28,10 +28,11 @@ from maptca.tracking import Tracker
 from maptca.train.bc import BCConfig, BCResult, run_key, train_bc
 from maptca.train.build import build_policy, embed_plan
 from maptca.train.checkpoint import load_policy, save_policy
-from maptca.train.dagger import (Candidate, DAggerConfig, KeyposeOracle, fit_strokes, relabel_pushes, revalidate_top,
-                                 select_round, train_with_corrections, validate_ensembles)
+from maptca.train.dagger import Candidate, DAggerConfig, train_with_corrections
 from maptca.train.dappo import DAPPOConfig, train_dappo
 from maptca.train.demos import align_pushes, body_names, load_lh_demo, split_episodes, to_samples
+from maptca.train.oracle import KeyposeOracle, fit_strokes, relabel_pushes
+from maptca.train.selection import revalidate_top, select_round, validate_ensembles
 from maptca.viz.plots import plot_curves
 
 log = logging.getLogger(__name__)
@@ -160,7 +161,7 @@ class _SeedSetup:
 
     @classmethod
     def make(cls, data: TaskData, episodes: list, step_embeddings, sizes: dict, config: BCConfig,
-             val_fraction: float) -> "_SeedSetup":
+             val_fraction: float, code_version: str) -> "_SeedSetup":
         def build():
             return build_policy(episodes, data.reply, step_embeddings, sizes, seed=config.seed)
 
@@ -169,7 +170,7 @@ class _SeedSetup:
         S, W = policy.config.max_plan_steps, policy.config.window
         train = to_samples(train_eps, W, S)
         val = to_samples(val_eps, W, S) if val_eps else train.take(slice(0, 0))
-        inputs = (data.fingerprint, json.dumps(policy.config.to_dict()), str(val_fraction))
+        inputs = (data.fingerprint, json.dumps(policy.config.to_dict()), str(val_fraction), code_version)
         return cls(build, policy, train_eps, train, val, inputs, run_key(config, *inputs))
 
 
@@ -200,7 +201,7 @@ def fit_oracles(data: TaskData, train_eps: list, strokes: dict, dagger: DAggerCo
 def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: float, out_dir: Path, work_dir: Path,
                  tracker: Tracker, tags: dict[str, str], evaluation: CheckpointEval, embedder,
                  on_epoch_end=None, run_name: str = "bc_checkpoint", dagger: DAggerConfig | None = None,
-                 extra_seeds: Sequence[int] = ()) -> dict:
+                 extra_seeds: Sequence[int] = (), code_version: str = "") -> dict:
     """BC on LH_demo (then `dagger.rounds` rounds of keypose-oracle corrections, `maptca.train.dagger`): writes
     policy.pt, metrics.json and curves.png to `out_dir` atomically; returns the summary. `run_name`: the MLflow
     run's name, before ``/<partition>``.
@@ -213,7 +214,10 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
 
     With `dagger.val_top`, the checkpoint is the best of that many best candidates on the validation scenes and
     `dagger.val_more_episodes` more (`revalidate_top`); with `dagger.val_ensemble_sizes` too, an ensemble of the
-    best of them (`validate_ensembles`, `TCAEnsemble`) where it scores higher on those scenes."""
+    best of them (`validate_ensembles`, `TCAEnsemble`) where it scores higher on those scenes.
+
+    `code_version`: the version of the code that trains (the asset's): every training's run key holds it, so a
+    training's state is resumed, or a finished one reused, only by the same code; other code trains anew."""
     dagger = dagger or DAggerConfig()
     if extra_seeds and not dagger.val_episodes:
         raise ValueError(f"extra_seeds {list(extra_seeds)!r} need validation scenes to choose among the seeds; "
@@ -229,7 +233,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     sizes = {**sizes, "push_hands": push_hands, "hide_pushed": hide_pushed}
     episodes, strokes = load_demos(data, push_hands, hide_pushed)
     step_embeddings = embed_plan(data.reply, data.objects, embedder)
-    first = _SeedSetup.make(data, episodes, step_embeddings, sizes, config, val_fraction)
+    first = _SeedSetup.make(data, episodes, step_embeddings, sizes, config, val_fraction, code_version)
     policy_config = first.policy.config
     # the rollouts, validations and check run it
     spec = data.env_spec(policy_config.max_plan_steps, **va_options(policy_config))
@@ -254,7 +258,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
         for seed in extra_seeds:   # the kept candidate's chain again, from scratch, at each further seed
             redo, offset, seeded = candidates[chosen].chain_only(dagger), len(history), replace(config, seed=seed)
             log.info("BC stage %s: %s again at seed %d", data.partition, candidates[chosen].name, seed)
-            setup = _SeedSetup.make(data, episodes, step_embeddings, sizes, seeded, val_fraction)
+            setup = _SeedSetup.make(data, episodes, step_embeddings, sizes, seeded, val_fraction, code_version)
             stage = _train_seed(setup, seeded, redo, fit_oracles(data, setup.train_eps, strokes, redo), spec,
                                 work_dir / f"seed{seed}", lambda row, epoch, o=offset: run(row, o + epoch),
                                 None if on_epoch_end is None else (lambda e, o=offset: on_epoch_end(o + e)))
@@ -308,7 +312,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
 def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: Path, work_dir: Path,
                     tracker: Tracker, tags: dict[str, str], evaluation: CheckpointEval,
                     on_iteration_end=None, run_name: str = "dappo_checkpoint",
-                    validation: CheckpointEval | None = None, val_margin: float = 1.0) -> dict:
+                    validation: CheckpointEval | None = None, val_margin: float = 1.0, code_version: str = "") -> dict:
     """DA-PPO from the BC policy in `bc_dir`: writes policy.pt, metrics.json and curves.png to `out_dir`.
 
     With `validation`, the fine-tuned policy and BC's are run on its scenes, and the fine-tuned one is the
@@ -317,7 +321,8 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
     evaluation's spread either way, and a gain within the validation's noise is as likely a loss on other
     scenes. lh1 in the graph of 7097ff0: DA-PPO validated 0.915 against 0.905 (a gain of 0.4 standard errors)
     and scored 0.905 against BC's 0.935 on the test scenes. The training is kept either way (its curves, its
-    state, and the fine-tuned policy in `FINETUNED_FILE` where BC's is the checkpoint)."""
+    state, and the fine-tuned policy in `FINETUNED_FILE` where BC's is the checkpoint). `code_version`: as for
+    `run_bc_stage`, in the training's run key."""
     policy, meta = load_policy(bc_dir / POLICY_FILE, config.device)
     if meta.get("horizon") != data.horizon:
         raise ValueError(f"the BC policy in {bc_dir} was trained for horizon {meta.get('horizon')}, this run uses "
@@ -326,7 +331,8 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
     S, W = policy.config.max_plan_steps, policy.config.window
     demos = to_samples(episodes, W, S)
     bc_bytes = (bc_dir / POLICY_FILE).read_bytes()
-    key = hashlib.sha256(json.dumps([asdict(config), data.fingerprint]).encode() + bc_bytes).hexdigest()[:16]
+    key = hashlib.sha256(json.dumps([asdict(config), data.fingerprint, code_version]).encode()
+                         + bc_bytes).hexdigest()[:16]
     work_dir.mkdir(parents=True, exist_ok=True)
     spec = data.env_spec(S, **va_options(policy.config))
     params = {**asdict(config), "horizon": data.horizon, "demo_samples": len(demos),
