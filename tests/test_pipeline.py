@@ -124,14 +124,14 @@ def test_code_version_tracks_sources():
 
 
 def test_a_code_version_counts_the_modules_its_modules_import_through_others(tmp_path, monkeypatch):
-    from assets_defs import code_version
-    from assets_defs.code_version import module_closure
+    from maptca import sources
+    from maptca.sources import module_closure
 
     # the training assets' versions follow DAgger's rollouts into the simulation and the inference they run
     closure = module_closure("maptca.train.stages")
     assert {"maptca.train.oracle", "maptca.train.selection", "maptca.sim.env", "maptca.sim.task_space",
             "maptca.policy.inference"} <= closure
-    assert not any(m.startswith(("dagster", "torch", "assets_defs")) for m in closure)   # its own package only
+    assert all(m.split(".")[0] == "maptca" for m in closure)   # its own package only
     # a package of three modules: a imports b in a function, b imports c's attribute; d is imported by no one
     pkg = tmp_path / "cvpkg"
     (pkg / "sub").mkdir(parents=True)
@@ -147,7 +147,7 @@ def test_a_code_version_counts_the_modules_its_modules_import_through_others(tmp
     (pkg / "c.py").write_text("VALUE = 2\n")
     assert code_version_of("cvpkg.a") != before   # two imports away
     (pkg / "sub" / "b.py").write_text("import os\nfrom cvpkg.c import VALUE\nfrom cvpkg import d\n")
-    code_version.imported_modules.cache_clear()    # (read once per process: the assets' versions are fixed)
+    sources.imported_modules.cache_clear()    # (read once per process: the assets' versions are fixed)
     assert module_closure("cvpkg.a") == {"cvpkg.a", "cvpkg.sub.b", "cvpkg.c", "cvpkg.d"}
 
 

@@ -567,6 +567,17 @@ def test_evaluation_cache_returns_the_kept_result_and_misses_on_other_weights_or
     assert json.loads(kept.read_text())["returns"] == pytest.approx(first.returns.tolist())
 
 
+def test_the_evaluation_cache_keys_on_the_code_an_evaluation_runs_and_not_on_the_rest():
+    from maptca.eval.cache import EVALUATION_MODULES
+    from maptca.sources import module_closure
+
+    code = module_closure(*EVALUATION_MODULES)
+    assert {"maptca.eval.rollout", "maptca.policy.inference", "maptca.sim.env", "maptca.sim.task_space",
+            "maptca.sim.vector", "maptca.planner.reward"} <= code
+    # the training, the planner and the reports: a change there keeps the evaluations of unchanged weights
+    assert not code & {"maptca.train.bc", "maptca.train.dagger", "maptca.train.dappo", "maptca.train.stages",
+                       "maptca.planner.planner", "maptca.eval.report"}
+
 def test_eval_report_reads_the_training_checks_evaluation_from_the_cache(lh1, tmp_path):
     """The training check leaves the spec's defaults unset and eval_report fills them from the checkpoint's
     meta (`trained_objects`): one env, so one key; other trained objects are another frame, another key."""

@@ -6,8 +6,10 @@ The key is a sha256 of the policy's weights (its action std only where the evalu
 env spec with its defaults resolved (task, objects, plan and reward, horizon), the seeds, the action mode (mean
 or sampled), the torch device type, the machine (`maptca.host.host_tags`: the CPU, the instruction set torch's
 kernels use, the numeric stack's versions, whose float results differ in the last bits, which a closed loop can
-turn into another outcome), and the source of the whole ``maptca`` package plus the robot models: any code
-change is a miss, never a stale hit, and a cache copied to another machine is evaluated again there.
+turn into another outcome), and the source of the code an evaluation runs (`EVALUATION_MODULES` and every
+``maptca`` module they import, `maptca.sources`) plus the robot models: a change to that code is a miss, never a
+stale hit, and a cache copied to another machine is evaluated again there. A change elsewhere (the training, the
+planner, the reports) keeps the evaluations of policies whose weights it did not change.
 """
 
 from __future__ import annotations
@@ -28,18 +30,20 @@ from maptca.policy.ensemble import TCAEnsemble
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.scene import models_dir
+from maptca.sources import module_closure, module_file
 
-PACKAGE_ROOT = Path(__file__).resolve().parents[1]
+# what an evaluation runs: the episodes' loop, the policies (one or an ensemble), the env around them
+EVALUATION_MODULES = ("maptca.eval.rollout", "maptca.policy.tca", "maptca.policy.ensemble", "maptca.policy.runtime")
 
 
 @lru_cache(maxsize=1)
 def source_digest() -> str:
-    """sha256 of every source file of ``maptca`` and every robot model file (names and contents)."""
-    files = {}
-    for label, root, pattern in (("maptca", PACKAGE_ROOT, "**/*.py"), ("robot_models", models_dir(), "**/*")):
-        for path in root.glob(pattern):
-            if path.is_file() and "__pycache__" not in path.parts:
-                files[f"{label}/{path.relative_to(root).as_posix()}"] = path
+    """sha256 of the source files of `EVALUATION_MODULES` and of what they import (`module_closure`), and of every
+    robot model file (names and contents)."""
+    files = {f"module:{m}": module_file(m) for m in module_closure(*EVALUATION_MODULES)}
+    for path in models_dir().glob("**/*"):
+        if path.is_file() and "__pycache__" not in path.parts:
+            files[f"robot_models/{path.relative_to(models_dir()).as_posix()}"] = path
     return files_digest(files)
 
 

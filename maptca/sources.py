@@ -1,0 +1,67 @@
+"""The source files a piece of library code runs: a module and every module of its package that it imports,
+directly or through others, read from the import statements (function-level ones included) without importing
+anything. The Dagster assets' code versions (`assets_defs.code_version`) and the evaluation cache's key
+(`maptca.eval.cache`) hash these files, so each changes with the code it stands for and with nothing else."""
+
+from __future__ import annotations
+
+import ast
+import functools
+import importlib.util
+from pathlib import Path
+
+
+def module_file(module: str) -> Path:
+    """The .py file of an importable module (a package gives its ``__init__.py``)."""
+    spec = importlib.util.find_spec(module)
+    if spec is None or spec.origin is None or not spec.origin.endswith(".py"):
+        raise ValueError(f"module {module!r} has no Python source file (spec: {spec})")
+    return Path(spec.origin)
+
+
+@functools.lru_cache(maxsize=None)
+def _package_dirs(package: str) -> tuple[Path, ...]:
+    spec = importlib.util.find_spec(package)
+    return tuple(Path(p) for p in (spec.submodule_search_locations or ())) if spec else ()
+
+
+def _is_module(name: str) -> bool:
+    """Whether dotted `name` is a .py file (a module, or a package's ``__init__``) in its top-level package's
+    folder (found without importing it)."""
+    top, *rest = name.split(".")
+    if not rest:
+        return any((d / "__init__.py").is_file() for d in _package_dirs(top))
+    return any((d.joinpath(*rest[:-1]) / f"{rest[-1]}.py").is_file() or (d.joinpath(*rest) / "__init__.py").is_file()
+               for d in _package_dirs(top))
+
+
+@functools.lru_cache(maxsize=None)   # the assets' versions read the shared modules again; their source is fixed
+def imported_modules(module: str) -> frozenset[str]:
+    """The modules of `module`'s own top-level package that its source imports (`import a.b`, `from a import b`,
+    `from a.b import c`; in functions too)."""
+    package = module.split(".")[0]
+    found = set()
+    for node in ast.walk(ast.parse(module_file(module).read_text(), str(module_file(module)))):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            # from a module, its attributes (no such file); from a package, maybe its modules
+            names = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+        else:
+            continue
+        found.update(n for n in names if n.split(".")[0] == package and _is_module(n))
+    return frozenset(found)
+
+
+def module_closure(*modules: str) -> set[str]:
+    """`modules` and every module they import from their own packages, transitively (`imported_modules`)."""
+    seen: set[str] = set()
+    todo = list(modules)
+    while todo:
+        module = todo.pop()
+        if module not in seen:
+            seen.add(module)
+            todo.extend(imported_modules(module) - seen)
+            parts = module.split(".")   # importing a module runs its packages' __init__ first
+            todo.extend(p for p in (".".join(parts[:i]) for i in range(1, len(parts))) if _is_module(p))
+    return seen
