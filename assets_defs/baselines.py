@@ -69,7 +69,9 @@ def _train_baseline(context: AssetExecutionContext, config: BaselineCheckpointCo
                     asset_name: str, method: str, use_context: bool) -> MaterializeResult:
     from maptca.baselines.handwritten import hand_written_reply
     from maptca.rag.embedder import Embedder
-    from maptca.train.stages import TaskData, demo_horizon, run_bc_stage, run_dappo_stage
+    from maptca.train.bc_stage import run_bc_stage
+    from maptca.train.dappo_stage import run_dappo_stage
+    from maptca.train.stages import TaskData, demo_horizon
 
     task = context.partition_key
     root = teleop_root(storage, task)

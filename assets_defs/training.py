@@ -19,14 +19,10 @@ from assets_defs.planner import _load_reply, lh_plan, r_llm
 from assets_defs.resources import Storage
 from maptca.sim.tasks import variant
 
-# what each training asset calls; the versions count what these import too (`code_version_of`)
-POLICY_MODULES = ("maptca.policy.tca", "maptca.policy.ensemble", "maptca.policy.config", "maptca.policy.features",
-                  "maptca.policy.action", "maptca.policy.runtime", "maptca.train.demos", "maptca.train.build",
-                  "maptca.train.losses", "maptca.train.checkpoint", "maptca.train.stages", "maptca.eval.rollout",
-                  "maptca.tracking")
-BC_MODULES = (*POLICY_MODULES, "maptca.train.bc", "maptca.train.dagger", "maptca.train.oracle",
-              "maptca.train.selection", "maptca.sim.vector")
-DAPPO_MODULES = (*POLICY_MODULES, "maptca.train.dappo", "maptca.sim.vector")
+# what each training asset calls; its version counts every module these import too (`code_version_of`), and
+# no more: a change to DA-PPO leaves BC's version, and so its trainings, as they are
+BC_MODULES = ("maptca.train.bc_stage",)
+DAPPO_MODULES = ("maptca.train.dappo_stage",)
 BC_CODE_VERSION = code_version_of(*BC_MODULES)
 DAPPO_CODE_VERSION = code_version_of(*DAPPO_MODULES)
 
@@ -271,7 +267,7 @@ def _dagger_metadata(summary: dict) -> dict:
 def bc_checkpoint(context: AssetExecutionContext, config: BCCheckpointConfig, storage: Storage) -> MaterializeResult:
     """The TCA policy after behavior cloning on LH_demo (offline phase), with its held-out loss and PA success."""
     from maptca.rag.embedder import Embedder
-    from maptca.train.stages import run_bc_stage
+    from maptca.train.bc_stage import run_bc_stage
 
     partition = context.partition_key
     data = _task_data(storage, partition, config.horizon_factor)
@@ -294,7 +290,8 @@ def bc_checkpoint(context: AssetExecutionContext, config: BCCheckpointConfig, st
 def dappo_checkpoint(context: AssetExecutionContext, config: DAPPOCheckpointConfig,
                      storage: Storage) -> MaterializeResult:
     """The TCA policy fine-tuned online with DA-PPO on R_LLM in parallel envs, from the BC weights."""
-    from maptca.train.stages import METRICS_FILE, run_dappo_stage
+    from maptca.train.dappo_stage import run_dappo_stage
+    from maptca.train.stages import METRICS_FILE
 
     partition = context.partition_key
     bc_dir = storage.path("bc_checkpoint", partition)

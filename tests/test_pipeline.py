@@ -127,11 +127,16 @@ def test_a_code_version_counts_the_modules_its_modules_import_through_others(tmp
     from maptca import sources
     from maptca.sources import module_closure
 
+    from assets_defs.training import BC_MODULES, DAPPO_MODULES
+
     # the training assets' versions follow DAgger's rollouts into the simulation and the inference they run
-    closure = module_closure("maptca.train.stages")
+    closure = module_closure(*BC_MODULES)
     assert {"maptca.train.oracle", "maptca.train.selection", "maptca.sim.env", "maptca.sim.task_space",
             "maptca.policy.inference"} <= closure
     assert all(m.split(".")[0] == "maptca" for m in closure)   # its own package only
+    # and no further: BC's version is not DA-PPO's code, nor DA-PPO's BC's and DAgger's
+    assert "maptca.train.dappo" not in closure
+    assert not module_closure(*DAPPO_MODULES) & {"maptca.train.bc", "maptca.train.dagger", "maptca.train.selection"}
     # a package of three modules: a imports b in a function, b imports c's attribute; d is imported by no one
     pkg = tmp_path / "cvpkg"
     (pkg / "sub").mkdir(parents=True)

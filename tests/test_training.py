@@ -428,7 +428,9 @@ def test_a_stage_reuses_its_trainings_only_for_the_same_code(lh1, dagger_runs, t
     the run keys, so a training by other code (a changed loss, say) is not taken for this code's."""
     from maptca.tracking import Tracker
     from maptca.train.checkpoint import save_policy
-    from maptca.train.stages import POLICY_FILE, CheckpointEval, run_bc_stage, run_dappo_stage
+    from maptca.train.bc_stage import run_bc_stage
+    from maptca.train.dappo_stage import run_dappo_stage
+    from maptca.train.stages import POLICY_FILE, CheckpointEval
 
     tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
     check = CheckpointEval(1, 20_000, num_envs=1, num_workers=1)
@@ -465,7 +467,8 @@ def test_bc_stage_mlflow_run_has_metrics_tags_and_checkpoint(lh1, tmp_path):
 
     from assets_defs.training import BC_CODE_VERSION, training_tags
     from maptca.tracking import Tracker
-    from maptca.train.stages import METRICS_FILE, POLICY_FILE, CheckpointEval, run_bc_stage
+    from maptca.train.bc_stage import run_bc_stage
+    from maptca.train.stages import METRICS_FILE, POLICY_FILE, CheckpointEval
 
     context = SimpleNamespace(run=SimpleNamespace(run_id="dagster-run-1"), asset_key=AssetKey("bc_checkpoint"),
                               partition_key="lh1")
@@ -1193,7 +1196,8 @@ def test_bc_stage_with_dagger_logs_every_rounds_epochs_and_its_settings(lh1, tmp
 
     from assets_defs.training import BCCheckpointConfig, dagger_settings
     from maptca.tracking import Tracker
-    from maptca.train.stages import CheckpointEval, run_bc_stage
+    from maptca.train.bc_stage import run_bc_stage
+    from maptca.train.stages import CheckpointEval
 
     dagger = dagger_settings(BCCheckpointConfig(dagger_rounds=1, dagger_episodes=1, dagger_envs=1,
                                                 dagger_val_episodes=1))
@@ -1219,18 +1223,18 @@ def test_bc_stage_trains_the_kept_chain_again_at_each_extra_seed_and_keeps_the_b
     from mlflow.tracking import MlflowClient
 
     from maptca.tracking import Tracker
-    from maptca.train import stages
+    from maptca.train import bc_stage, stages
     from maptca.train.dagger import DAggerConfig
 
     # tiny policies all validate at 0, and a tie keeps BC: here the validation keeps the last candidate instead,
     # so that seed 0's DAgger round is what trains again (the scores are the real validation's)
-    real = stages.select_round
-    monkeypatch.setattr(stages, "select_round",
+    real = bc_stage.select_round
+    monkeypatch.setattr(bc_stage, "select_round",
                         lambda policies, *a, **k: (len(policies) - 1, real(policies, *a, **k)[1]))
     dagger = DAggerConfig(rounds=1, episodes=1, num_envs=1, val_episodes=1)
     tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
     cfg = BCConfig(epochs=2, batch_size=128, threads=1)
-    summary = stages.run_bc_stage(lh1.data, SIZES, cfg, 0.5, tmp_path / "out", tmp_path / "work", tracker, {},
+    summary = bc_stage.run_bc_stage(lh1.data, SIZES, cfg, 0.5, tmp_path / "out", tmp_path / "work", tracker, {},
                                   stages.CheckpointEval(1, 10_000, num_envs=1), lh1.embedder, dagger=dagger,
                                   extra_seeds=(1,))
     names, scores = summary["dagger_candidates"], summary["dagger_val_pa_success"]
@@ -1259,12 +1263,12 @@ def test_bc_stage_keeps_the_best_of_its_re_validated_candidates_and_logs_their_s
     from mlflow.tracking import MlflowClient
 
     from maptca.tracking import Tracker
-    from maptca.train import stages
+    from maptca.train import bc_stage, stages
     from maptca.train.dagger import DAggerConfig
 
     dagger = DAggerConfig(rounds=1, episodes=1, num_envs=1, val_episodes=1, val_top=2, val_more_episodes=1)
     tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
-    summary = stages.run_bc_stage(lh1.data, SIZES, BCConfig(epochs=2, batch_size=128, threads=1), 0.5,
+    summary = bc_stage.run_bc_stage(lh1.data, SIZES, BCConfig(epochs=2, batch_size=128, threads=1), 0.5,
                                   tmp_path / "out", tmp_path / "work", tracker, {},
                                   stages.CheckpointEval(1, 10_000, num_envs=1), lh1.embedder, dagger=dagger)
     names, again = summary["dagger_candidates"], summary["dagger_revalidated"]
@@ -1283,7 +1287,8 @@ def test_bc_stage_keeps_the_best_of_its_re_validated_candidates_and_logs_their_s
 def test_bc_stage_without_dagger_validates_bc_at_each_extra_seed(lh1, tmp_path):
     from maptca.tracking import Tracker
     from maptca.train.dagger import DAggerConfig
-    from maptca.train.stages import CheckpointEval, run_bc_stage
+    from maptca.train.bc_stage import run_bc_stage
+    from maptca.train.stages import CheckpointEval
 
     summary = run_bc_stage(lh1.data, SIZES, BCConfig(epochs=2, batch_size=128, threads=1), 0.5, tmp_path / "out",
                            tmp_path / "work", Tracker(tmp_path / "mlflow", "maptca/lh1"), {},
@@ -1298,7 +1303,8 @@ def test_bc_stage_shows_no_hand_and_hides_nothing_on_a_plan_without_a_free_push(
     """lh1 has no push: push_hands and hide_pushed asked for change neither its policy's VA nor its run keys."""
     from maptca.tracking import Tracker
     from maptca.train.checkpoint import load_policy
-    from maptca.train.stages import POLICY_FILE, CheckpointEval, run_bc_stage
+    from maptca.train.bc_stage import run_bc_stage
+    from maptca.train.stages import POLICY_FILE, CheckpointEval
 
     summary = run_bc_stage(lh1.data, {**SIZES, "push_hands": True, "hide_pushed": True},
                            BCConfig(epochs=1, batch_size=128, threads=1), 0.5, tmp_path / "out", tmp_path / "work",
@@ -1315,7 +1321,8 @@ def test_bc_stage_shows_no_hand_and_hides_nothing_on_a_plan_without_a_free_push(
 def test_bc_stage_rejects_extra_seeds_it_cannot_choose_among(lh1, tmp_path, extra_seeds, val_episodes, bad):
     from maptca.tracking import Tracker
     from maptca.train.dagger import DAggerConfig
-    from maptca.train.stages import CheckpointEval, run_bc_stage
+    from maptca.train.bc_stage import run_bc_stage
+    from maptca.train.stages import CheckpointEval
 
     with pytest.raises(ValueError, match=re.escape(bad)):
         run_bc_stage(lh1.data, SIZES, BCConfig(epochs=1), 0.5, tmp_path / "out", tmp_path / "work",
@@ -1345,7 +1352,8 @@ def test_dappo_stage_keeps_bcs_policy_when_the_fine_tuned_one_validates_no_bette
     from maptca.eval.rollout import evaluate_policy
     from maptca.tracking import Tracker
     from maptca.train.checkpoint import load_file, load_policy, save_policy
-    from maptca.train.stages import FINETUNED_FILE, POLICY_FILE, STATE_FILE, CheckpointEval, run_dappo_stage
+    from maptca.train.dappo_stage import run_dappo_stage
+    from maptca.train.stages import FINETUNED_FILE, POLICY_FILE, STATE_FILE, CheckpointEval
 
     bc = dagger_runs.full   # a policy that reaches the lifts: DA-PPO can move its validation score either way
     bc_dir = tmp_path / "bc"
@@ -1611,17 +1619,17 @@ def test_bc_stage_keeps_an_ensemble_that_validates_above_its_best_candidate_and_
     from maptca.eval.cache import policy_digest
     from maptca.policy.ensemble import TCAEnsemble
     from maptca.tracking import Tracker
-    from maptca.train import stages
+    from maptca.train import bc_stage, stages
     from maptca.train.dagger import DAggerConfig
 
     # tiny policies validate alike: the ensemble's real score is lifted here so that the stage keeps it
-    real = stages.validate_ensembles
-    monkeypatch.setattr(stages, "validate_ensembles",
+    real = bc_stage.validate_ensembles
+    monkeypatch.setattr(bc_stage, "validate_ensembles",
                         lambda *a, **k: [(m, e, s + 1.0) for m, e, s in real(*a, **k)])
     dagger = DAggerConfig(rounds=1, episodes=1, num_envs=1, val_episodes=1, val_top=2, val_more_episodes=1,
                           val_ensemble_sizes=(2,))
     tracker = Tracker(tmp_path / "mlflow", "maptca/lh1")
-    summary = stages.run_bc_stage(lh1.data, SIZES, BCConfig(epochs=2, batch_size=128, threads=1), 0.5,
+    summary = bc_stage.run_bc_stage(lh1.data, SIZES, BCConfig(epochs=2, batch_size=128, threads=1), 0.5,
                                   tmp_path / "bc", tmp_path / "work", tracker, {},
                                   stages.CheckpointEval(1, 10_000, num_envs=1), lh1.embedder, dagger=dagger)
     again = summary["dagger_revalidated"]
