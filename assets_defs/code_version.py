@@ -13,7 +13,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from maptca.io_utils import files_digest
-from maptca.sources import module_closure, module_file
+from maptca.sources import closure_files
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 HASH_CHARS = 12
@@ -33,9 +33,7 @@ def code_version_of(*modules: str, extra_files: Iterable[str | Path] = ()) -> st
     """
     if not modules and not extra_files:
         raise ValueError("code_version_of needs at least one module or extra file")
-    files: dict[str, Path] = {}
-    for module in sorted(module_closure(*modules)):
-        files[f"module:{module}"] = module_file(module)
+    files = closure_files(*modules)
     for pattern in extra_files:
         matches = sorted(REPO_ROOT.glob(str(pattern)))
         if not matches:

@@ -41,7 +41,8 @@ def imported_modules(module: str) -> frozenset[str]:
     `from a.b import c`; in functions too)."""
     package = module.split(".")[0]
     found = set()
-    for node in ast.walk(ast.parse(module_file(module).read_text(), str(module_file(module)))):
+    path = module_file(module)
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
             names = [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
@@ -65,3 +66,8 @@ def module_closure(*modules: str) -> set[str]:
             parts = module.split(".")   # importing a module runs its packages' __init__ first
             todo.extend(p for p in (".".join(parts[:i]) for i in range(1, len(parts))) if _is_module(p))
     return seen
+
+
+def closure_files(*modules: str) -> dict[str, Path]:
+    """The source file of every module of `module_closure`, by a checkout-independent name (``module:<name>``)."""
+    return {f"module:{m}": module_file(m) for m in sorted(module_closure(*modules))}

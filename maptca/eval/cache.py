@@ -30,7 +30,7 @@ from maptca.policy.ensemble import TCAEnsemble
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.scene import models_dir
-from maptca.sources import module_closure, module_file
+from maptca.sources import closure_files
 
 # what an evaluation runs: the episodes' loop, the policies (one or an ensemble), the env around them
 EVALUATION_MODULES = ("maptca.eval.rollout", "maptca.policy.tca", "maptca.policy.ensemble", "maptca.policy.runtime")
@@ -40,7 +40,7 @@ EVALUATION_MODULES = ("maptca.eval.rollout", "maptca.policy.tca", "maptca.policy
 def source_digest() -> str:
     """sha256 of the source files of `EVALUATION_MODULES` and of what they import (`module_closure`), and of every
     robot model file (names and contents)."""
-    files = {f"module:{m}": module_file(m) for m in module_closure(*EVALUATION_MODULES)}
+    files = closure_files(*EVALUATION_MODULES)
     for path in models_dir().glob("**/*"):
         if path.is_file() and "__pycache__" not in path.parts:
             files[f"robot_models/{path.relative_to(models_dir()).as_posix()}"] = path
