@@ -19,7 +19,7 @@ from maptca.sim.tasks import TASKS
 
 TELEOP_CODE_VERSION = code_version_of("maptca.baselines.teleop", "maptca.baselines.handwritten", "maptca.planner.demo",
                                       "maptca.planner.lh_demo_io", "maptca.planner.reward", "maptca.teleop.scripted",
-                                      "maptca.sim.env")
+                                      "maptca.sim.env", "maptca.sim.nominal")
 BASELINE_CODE_VERSION = code_version_of("maptca.baselines.handwritten", *sorted(set(BC_MODULES + DAPPO_MODULES)))
 
 
@@ -39,7 +39,7 @@ def lh_teleop_dataset(context: AssetExecutionContext, config: LHDemoConfig, stor
     from maptca.baselines.handwritten import hand_written_reply
     from maptca.baselines.teleop import record_teleop_demo
     from maptca.planner.lh_demo_io import write_lh_demos
-    from maptca.planner.planner import scene_bodies
+    from maptca.sim.nominal import scene_bodies
 
     task = context.partition_key
     demos = collect_demos_until(lambda seed: record_teleop_demo(task, seed), config, context.log)

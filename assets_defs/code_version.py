@@ -17,6 +17,9 @@ from maptca.sources import closure_files
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 HASH_CHARS = 12
+# version -> the modules it was made from: the test that every asset's version covers the library code its
+# function runs (`maptca.sources.called_modules`) reads them back
+VERSION_MODULES: dict[str, tuple[str, ...]] = {}
 
 
 def code_version_of(*modules: str, extra_files: Iterable[str | Path] = ()) -> str:
@@ -40,4 +43,6 @@ def code_version_of(*modules: str, extra_files: Iterable[str | Path] = ()) -> st
             raise ValueError(f"extra file pattern {str(pattern)!r} matches no file under {REPO_ROOT}")
         for path in matches:
             files[f"file:{path.relative_to(REPO_ROOT).as_posix()}"] = path
-    return files_digest(files)[:HASH_CHARS]
+    version = files_digest(files)[:HASH_CHARS]
+    VERSION_MODULES[version] = modules
+    return version

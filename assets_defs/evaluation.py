@@ -25,7 +25,8 @@ from assets_defs.training import EVAL_SEED, _device, dappo_checkpoint
 from maptca.sim.tasks import variant
 
 EVAL_CODE_VERSION = code_version_of("maptca.eval.compare", "maptca.eval.report", "maptca.eval.rollout",
-                                    "maptca.viz.rerun_eval", "maptca.viz.plots", "maptca.policy.runtime")
+                                    "maptca.viz.rerun_eval", "maptca.viz.plots", "maptca.policy.runtime",
+                                    "maptca.baselines.handwritten", "maptca.train.stages")
 TABLE_CODE_VERSION = code_version_of("maptca.eval.report", "maptca.viz.plots")
 REPORT_FILE, TABLE_MD, TABLE_JSON = "report.json", "table_ii.md", "table_ii.json"
 DEFAULT_SEED = EVAL_SEED   # the checkpoints' checks run on these seeds too (see EVAL_SEED)
@@ -85,7 +86,7 @@ def eval_report(context: AssetExecutionContext, config: EvalReportConfig, storag
     PA per arm by the env's predicates, Table II's columns with 95 % Wilson intervals, rerun recordings."""
     from maptca.eval.compare import evaluate_method, load_checkpoints
     from maptca.eval.report import METHODS, PAPER_N, PAPER_TABLE, table_ii, table_markdown
-    from maptca.train.stages import eval_seeds
+    from maptca.eval.rollout import eval_seeds
     from maptca.viz.plots import plot_success_bars
     from maptca.viz.rerun_eval import write_eval_recording
 

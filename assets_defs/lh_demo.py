@@ -18,12 +18,12 @@ from maptca.data.dpa import load_lerobot, read_columns
 from maptca.data.features import REWARD
 from maptca.planner.demo import DPASource, synthesize
 from maptca.planner.lh_demo_io import LH_META, write_lh_demos
-from maptca.planner.planner import scene_bodies
+from maptca.sim.nominal import scene_bodies
 from maptca.planner.sanity import reward_rises
 from maptca.sim.tasks import TASKS, variant
 
 LH_DEMO_CODE_VERSION = code_version_of("maptca.planner.demo", "maptca.planner.lh_demo_io", "maptca.planner.reward",
-                                       "maptca.teleop.scripted", "maptca.sim.env")
+                                       "maptca.teleop.scripted", "maptca.sim.env", "maptca.sim.nominal")
 SUCCESS_TARGET = 0.9
 
 

@@ -19,7 +19,7 @@ from assets_defs.rag import d_rag
 from assets_defs.resources import Storage
 from assets_defs.scene import scene
 from maptca.planner.backends import BackendConfig
-from maptca.planner.planner import PlanningError, plan_request, planning_scene
+from maptca.planner.planner import PlanningError, plan_request
 from maptca.planner.reward import RewardLLM
 from maptca.planner.sanity import reward_along_execution
 from maptca.planner.schedule import finish_times
@@ -27,13 +27,14 @@ from maptca.planner.schema import PlannerReply
 from maptca.planner.validate import Reachability, validate_reply
 from maptca.rag.database import RagIndex
 from maptca.rag.embedder import Embedder
+from maptca.sim.nominal import planning_scene
 from maptca.sim.tasks import TASKS, variant
 
 PLANNER_CODE_VERSION = code_version_of(
     "maptca.planner.backends", "maptca.planner.composer", "maptca.planner.planner", "maptca.planner.request",
     "maptca.planner.rewards_default", "maptca.planner.schedule", "maptca.planner.schema", "maptca.planner.validate",
     "maptca.rag.database", extra_files=["maptca/planner/prompts/*"])
-R_LLM_CODE_VERSION = code_version_of("maptca.planner.reward", "maptca.planner.schema")
+R_LLM_CODE_VERSION = code_version_of("maptca.planner.reward", "maptca.planner.schema", "maptca.sim.nominal")
 PLAN_FILE, R_LLM_FILE = "plan.json", "r_llm.json"
 
 

@@ -17,7 +17,7 @@ from maptca.sim.tasks import check_task, variant
 
 MJB_NAME, XML_NAME = "scene.mjb", "scene.xml"
 SCENE_CODE_VERSION = code_version_of("maptca.sim.scene", "maptca.sim.objects", "maptca.sim.tasks",
-                                     extra_files=["robot_models/*.xml"])
+                                     "maptca.sim.robot", extra_files=["robot_models/*.xml"])
 
 
 @asset(partitions_def=variant_partitions, code_version=SCENE_CODE_VERSION, group_name="sim", kinds={"mujoco"})

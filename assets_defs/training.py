@@ -21,7 +21,7 @@ from maptca.sim.tasks import variant
 
 # what each training asset calls; its version counts every module these import too (`code_version_of`), and
 # no more: a change to DA-PPO leaves BC's version, and so its trainings, as they are
-BC_MODULES = ("maptca.train.bc_stage",)
+BC_MODULES = ("maptca.train.bc_stage", "maptca.rag.embedder")
 DAPPO_MODULES = ("maptca.train.dappo_stage",)
 BC_CODE_VERSION = code_version_of(*BC_MODULES)
 DAPPO_CODE_VERSION = code_version_of(*DAPPO_MODULES)

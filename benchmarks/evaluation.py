@@ -52,7 +52,7 @@ def _policy_and_spec(output_root: str):
         from maptca.baselines.handwritten import hand_written_reply
         from maptca.baselines.teleop import record_teleop_demo
         from maptca.planner.lh_demo_io import write_lh_demos
-        from maptca.planner.planner import scene_bodies
+        from maptca.sim.nominal import scene_bodies
         from maptca.planner.reward import to_pa_steps
         from maptca.rag.embedder import Embedder
         from maptca.train.build import build_policy, embed_plan

@@ -81,7 +81,8 @@ def _build(tmp: Path, embedder):
     from maptca.planner.backends import BackendConfig
     from maptca.planner.demo import DPASource, synthesize
     from maptca.planner.lh_demo_io import write_lh_demos
-    from maptca.planner.planner import plan_request, scene_bodies
+    from maptca.planner.planner import plan_request
+    from maptca.sim.nominal import scene_bodies
     from maptca.rag.database import RagIndex, build_entries
     from maptca.sim.tasks import TASKS, variant
 

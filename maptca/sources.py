@@ -54,6 +54,79 @@ def imported_modules(module: str) -> frozenset[str]:
     return frozenset(found)
 
 
+@functools.lru_cache(maxsize=None)
+def _tree(module: str) -> ast.Module:
+    path = module_file(module)
+    return ast.parse(path.read_text(), str(path))
+
+
+def _bindings(node: ast.Import | ast.ImportFrom) -> list[tuple[str, str]]:
+    """(the name an import statement binds, the module or attribute it brings in: `import a.b` binds ``a`` and
+    brings in ``a.b``)."""
+    if isinstance(node, ast.Import):
+        return [(a.asname or a.name.split(".")[0], a.name) for a in node.names]
+    if node.level or not node.module:
+        return []   # relative imports: not used in these packages
+    return [(a.asname or a.name, f"{node.module}.{a.name}") for a in node.names]
+
+
+def _walk_code(node: ast.AST):
+    """`ast.walk` without annotations and decorators: a parameter typed by a class does not run that class's code,
+    and an asset's decorator names its upstream assets (lineage), not code it runs."""
+    yield node
+    for field, value in ast.iter_fields(node):
+        if field not in ("annotation", "returns", "decorator_list"):
+            for child in value if isinstance(value, list) else [value]:
+                if isinstance(child, ast.AST):
+                    yield from _walk_code(child)
+
+
+def called_modules(module: str, name: str, package: str) -> set[str]:
+    """The modules of `package` that the top-level function or class `name` of `module` runs: those it imports in
+    its body, those whose names it reads from its module's top-level imports, and those of the functions and
+    classes of `module`'s own package that it calls (defined in its module or imported from another),
+    transitively. A helper is followed only where it is called: an asset named for its key is not run.
+
+    For an asset (`module` in ``assets_defs``, `package` ``"maptca"``) that is the library code its function runs,
+    which its code version's modules must cover (tested)."""
+    own = module.split(".")[0]
+    found: set[str] = set()
+    seen: set[tuple[str, str]] = set()
+    todo = [(module, name)]
+
+    def reach(dotted: str, called: bool) -> None:
+        target = dotted if _is_module(dotted) else dotted.rpartition(".")[0]
+        if not target or not _is_module(target):
+            return
+        if target.split(".")[0] == package:
+            found.add(target)
+        elif called and target.split(".")[0] == own and target != dotted:
+            todo.append((target, dotted.rpartition(".")[2]))
+
+    while todo:
+        mod, nm = todo.pop()
+        if (mod, nm) in seen:
+            continue
+        seen.add((mod, nm))
+        tree = _tree(mod)
+        defs = {n.name: n for n in tree.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))}
+        top = dict(b for n in tree.body if isinstance(n, (ast.Import, ast.ImportFrom)) for b in _bindings(n))
+        if nm not in defs:
+            continue   # a constant or a name it re-exports: nothing to run
+        nodes = list(_walk_code(defs[nm]))
+        calls = {id(n.func) for n in nodes if isinstance(n, ast.Call)}
+        for sub in nodes:
+            if isinstance(sub, (ast.Import, ast.ImportFrom)):
+                for _, dotted in _bindings(sub):
+                    reach(dotted, called=False)
+            elif isinstance(sub, ast.Name) and isinstance(sub.ctx, ast.Load):
+                if sub.id in defs and id(sub) in calls:
+                    todo.append((mod, sub.id))
+                elif sub.id in top:
+                    reach(top[sub.id], called=id(sub) in calls)
+    return found
+
+
 def module_closure(*modules: str) -> set[str]:
     """`modules` and every module they import from their own packages, transitively (`imported_modules`)."""
     seen: set[str] = set()

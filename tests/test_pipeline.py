@@ -156,6 +156,45 @@ def test_a_code_version_counts_the_modules_its_modules_import_through_others(tmp
     assert module_closure("cvpkg.a") == {"cvpkg.a", "cvpkg.sub.b", "cvpkg.c", "cvpkg.d"}
 
 
+def test_every_assets_code_version_covers_the_library_code_its_function_runs():
+    from assets_defs.code_version import VERSION_MODULES
+    from maptca.sources import called_modules, module_closure
+
+    gaps = {}
+    for asset_def in defs.assets:
+        fn = asset_def.op.compute_fn.decorated_fn
+        (version,) = set(asset_def.code_versions_by_key.values())
+        runs = called_modules(fn.__module__, fn.__name__, "maptca")
+        assert runs, f"{asset_def.key}: no library code found"
+        gaps[asset_def.key.to_user_string()] = sorted(runs - module_closure(*VERSION_MODULES[version]))
+    assert not any(gaps.values()), {k: v for k, v in gaps.items() if v}
+
+
+def test_called_modules_follows_what_a_function_runs_and_nothing_else(tmp_path, monkeypatch):
+    from maptca.sources import called_modules
+
+    lib, app = tmp_path / "cmlib", tmp_path / "cmapp"
+    for pkg in (lib, app):
+        pkg.mkdir()
+        (pkg / "__init__.py").write_text("")
+    for name in "abcdef":
+        (lib / f"{name}.py").write_text("VALUE = 1\n")
+    (app / "helpers.py").write_text("def helper():\n    from cmlib import b\n    return b\n"
+                                    "def not_called():\n    from cmlib import f\n")
+    (app / "other.py").write_text("from cmlib import e\ndef upstream():\n    return e.VALUE\n")
+    (app / "assets.py").write_text(
+        "from cmlib.c import VALUE\nfrom cmlib import d\nfrom cmapp.helpers import helper, not_called\n"
+        "from cmapp.other import upstream\n"
+        "def local():\n    import cmlib.a\n"
+        "@decorate(deps=[upstream])\n"
+        "def asset_fn(x: d.Typed) -> d.Typed:\n    helper()\n    local()\n    print(upstream.key, not_called)\n"
+        "    return VALUE\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    # its helpers' imports, in its own module and another, and the names it reads; not an annotation's module,
+    # nor a decorator's upstream asset, nor a helper it names without calling
+    assert called_modules("cmapp.assets", "asset_fn", "cmlib") == {"cmlib.a", "cmlib.b", "cmlib.c"}
+
+
 @pytest.mark.parametrize("partition", ["lh1", "lh1_unseen"])
 def test_scene_materializes(tmp_path, partition):
     storage = Storage(root=str(tmp_path / "out"))

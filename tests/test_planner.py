@@ -15,12 +15,13 @@ import pytest
 
 from maptca.planner.backends import Backend, BackendConfig, BackendError
 from maptca.planner.composer import Composer
-from maptca.planner.planner import PlanningError, plan, planning_scene
+from maptca.planner.planner import PlanningError, plan
 from maptca.planner.request import build_request
 from maptca.planner.reward import RewardLLM
 from maptca.planner.schema import Goal, PlannerReply, PlanStep, RewardTerm
 from maptca.planner.validate import Reachability, validate_reply
 from maptca.sim.geometry import tilt_of
+from maptca.sim.nominal import planning_scene
 from maptca.sim.tasks import TASKS, VARIANTS, variant
 
 

@@ -54,7 +54,8 @@ def lh1(smoke_dpa, rag, tmp_path_factory):
     from maptca.planner.backends import BackendConfig
     from maptca.planner.demo import DPASource, synthesize
     from maptca.planner.lh_demo_io import write_lh_demos
-    from maptca.planner.planner import plan_request, planning_scene
+    from maptca.planner.planner import plan_request
+    from maptca.sim.nominal import planning_scene
     from maptca.sim.tasks import TASKS, variant
     from maptca.train.stages import TaskData, demo_horizon
 

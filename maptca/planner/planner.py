@@ -15,7 +15,7 @@ from maptca.planner.schema import PlannerReply
 from maptca.planner.validate import Reachability, parse_reply, validate_reply
 from maptca.rag.database import RagIndex
 from maptca.rag.embedder import Embedder
-from maptca.sim.env import BimanualEnv, EnvConfig, Randomization
+from maptca.sim.nominal import planning_scene
 
 
 class PlanningError(RuntimeError):
@@ -52,22 +52,6 @@ def plan(req: PlanRequest, backend: Backend, reach: Reachability | None, max_att
         errors = errs
     raise PlanningError(f"planner backend {backend.label}: no valid plan for {req.request!r} after "
                         f"{len(attempts)} replies; the last one: " + "; ".join(errors[:6]), attempts)
-
-
-def planning_scene(task: str, objects: tuple[str, ...] = ()) -> BimanualEnv:
-    """The nominal scene (no randomisation) whose Env_d the planner reads."""
-    env = BimanualEnv(EnvConfig(task=task, objects=objects, randomization=Randomization(enabled=False)))
-    env.reset(seed=0)
-    return env
-
-
-def scene_bodies(task: str, objects: tuple[str, ...] = ()) -> list[str]:
-    """The task bodies of a scene variant, in observation order (the LH datasets' environment-state layout)."""
-    env = planning_scene(task, objects)
-    try:
-        return list(env.h.task_bodies)
-    finally:
-        env.close()
 
 
 def plan_request(request: str, task: str, objects: tuple[str, ...], index: RagIndex, embedder: Embedder,

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from maptca.eval.rollout import EvalResult, evaluate_policy
+from maptca.eval.rollout import EvalResult, eval_seeds, evaluate_policy
 from maptca.planner.lh_demo_io import LH_META
 from maptca.planner.reward import to_pa_steps
 from maptca.planner.schema import PlannerReply
@@ -82,10 +82,6 @@ def demo_horizon(lh_demo_root: str | Path, factor: float) -> int:
         raise ValueError(f"horizon_factor must be >= 1; got {factor}")
     demos = json.loads((Path(lh_demo_root) / LH_META).read_text())["demos"]
     return int(math.ceil(factor * max(d["frames"] for d in demos if d["success"])))
-
-
-def eval_seeds(episodes: int, seed0: int) -> list[int]:
-    return list(range(seed0, seed0 + episodes))
 
 
 @dataclass(frozen=True)
