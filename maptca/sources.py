@@ -35,14 +35,18 @@ def _is_module(name: str) -> bool:
                for d in _package_dirs(top))
 
 
+def _parse(module: str) -> ast.Module:
+    path = module_file(module)
+    return ast.parse(path.read_text(), str(path))
+
+
 @functools.lru_cache(maxsize=None)   # the assets' versions read the shared modules again; their source is fixed
 def imported_modules(module: str) -> frozenset[str]:
     """The modules of `module`'s own top-level package that its source imports (`import a.b`, `from a import b`,
     `from a.b import c`; in functions too)."""
     package = module.split(".")[0]
     found = set()
-    path = module_file(module)
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+    for node in ast.walk(_parse(module)):
         if isinstance(node, ast.Import):
             names = [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
@@ -55,9 +59,11 @@ def imported_modules(module: str) -> frozenset[str]:
 
 
 @functools.lru_cache(maxsize=None)
-def _tree(module: str) -> ast.Module:
-    path = module_file(module)
-    return ast.parse(path.read_text(), str(path))
+def _top_level(module: str) -> tuple[dict[str, ast.AST], dict[str, str]]:
+    """`module`'s top-level functions and classes by name, and what its top-level imports bind (`_bindings`)."""
+    body = _parse(module).body
+    defs = {n.name: n for n in body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))}
+    return defs, dict(b for n in body if isinstance(n, (ast.Import, ast.ImportFrom)) for b in _bindings(n))
 
 
 def _bindings(node: ast.Import | ast.ImportFrom) -> list[tuple[str, str]]:
@@ -95,6 +101,8 @@ def called_modules(module: str, name: str, package: str) -> set[str]:
     todo = [(module, name)]
 
     def reach(dotted: str, called: bool) -> None:
+        if dotted.split(".")[0] not in (package, own):
+            return   # another package's: neither counted nor followed
         target = dotted if _is_module(dotted) else dotted.rpartition(".")[0]
         if not target or not _is_module(target):
             return
@@ -108,9 +116,7 @@ def called_modules(module: str, name: str, package: str) -> set[str]:
         if (mod, nm) in seen:
             continue
         seen.add((mod, nm))
-        tree = _tree(mod)
-        defs = {n.name: n for n in tree.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))}
-        top = dict(b for n in tree.body if isinstance(n, (ast.Import, ast.ImportFrom)) for b in _bindings(n))
+        defs, top = _top_level(mod)
         if nm not in defs:
             continue   # a constant or a name it re-exports: nothing to run
         nodes = list(_walk_code(defs[nm]))

@@ -57,12 +57,12 @@ class EvalResult:
         return int(self.unstable.sum())
 
 
-@torch.inference_mode()
 def eval_seeds(episodes: int, seed0: int) -> list[int]:
     """The seeds of `episodes` evaluation episodes from `seed0` (every evaluation's and check's episodes)."""
     return list(range(seed0, seed0 + episodes))
 
 
+@torch.inference_mode()
 def evaluate_policy(policy: TCAPolicy, spec: PolicyEnvSpec, seeds: Sequence[int], num_envs: int = 8,
                     num_workers: int | None = None, deterministic: bool = True, progress: bool = True,
                     cache_dir: str | Path | None = None) -> EvalResult:
