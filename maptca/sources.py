@@ -47,13 +47,12 @@ def imported_modules(module: str) -> frozenset[str]:
     package = module.split(".")[0]
     found = set()
     for node in ast.walk(_parse(module)):
-        if isinstance(node, ast.Import):
-            names = [a.name for a in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            # from a module, its attributes (no such file); from a package, maybe its modules
-            names = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
-        else:
+        if not isinstance(node, (ast.Import, ast.ImportFrom)):
             continue
+        # from a module, its attributes (no such file); from a package, maybe its modules
+        names = [dotted for _, dotted in _bindings(node)]
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names.append(node.module)
         found.update(n for n in names if n.split(".")[0] == package and _is_module(n))
     return frozenset(found)
 
