@@ -66,7 +66,7 @@ def _with_baselines(ops: dict[str, Any], evaluation: dict[str, Any], check_episo
         # DAgger (not in the paper) is MAP-TCA's only: the baselines train as published; it would double the
         # added training time (their config can switch it on: --set tca_checkpoint.bc.dagger_rounds=1)
         for field in ("dagger_rounds", "dagger_stall_factors", "dagger_oracles", "extra_seeds",
-                      "dagger_val_ensembles", "dagger_val_ensemble_combine"):
+                      "dagger_val_ensembles", "dagger_val_ensemble_combine", "dagger_val_push_expert"):
             ops[name]["config"]["bc"].pop(field, None)
         # so is DA-PPO's validation against BC (with no DAgger validation in the cache, it would cost them two
         # evaluations a task): their DA-PPO policy is kept, as published

@@ -117,6 +117,10 @@ class BCCheckpointConfig(_TrainingConfig):
     dagger_val_ensemble_combine: Literal["mean", "medoid"] = Field(
         default="mean", description="how an ensemble combines its members' commands: their mean, or per arm the "
         "command of the member nearest the others (\"medoid\")")
+    dagger_val_push_expert: bool = Field(default=False, description="on a plan with a free push (a drawer, a "
+                                         "tray), a BC policy that sees its pushing hand (push_hands) drives each "
+                                         "free push of the best re-validated candidate; scored on the same scenes, "
+                                         "that is the checkpoint if it scores higher (needs dagger_val_top)")
     extra_seeds: list[int] = Field(default=[], description="further seeds at which the candidate the validation "
                                    "keeps is trained again from scratch (its held-out split, weights, batches and "
                                    "DAgger scenes' corrections); the validation then keeps the best of all "
@@ -188,14 +192,15 @@ def dagger_settings(config: BCCheckpointConfig):
                         val_episodes=config.dagger_val_episodes, val_seed0=VAL_SEED,
                         val_top=config.dagger_val_top, val_more_episodes=config.dagger_val_more_episodes,
                         val_ensemble_sizes=config.dagger_val_ensembles,
-                        val_ensemble_combine=config.dagger_val_ensemble_combine)
+                        val_ensemble_combine=config.dagger_val_ensemble_combine,
+                        val_push_expert=config.dagger_val_push_expert)
 
 
 def dagger_trainings(config: BCCheckpointConfig) -> int:
     """The trainings of a BC stage at most: BC's, then one per DAgger round of each chain (a stall cap and an
-    oracle), then BC's and the kept chain's rounds again at each extra seed."""
+    oracle), then BC's and the kept chain's rounds again at each extra seed, and the push expert's."""
     return (1 + config.dagger_rounds * len(dagger_settings(config).chains)
-            + (1 + config.dagger_rounds) * len(config.extra_seeds))
+            + (1 + config.dagger_rounds) * len(config.extra_seeds) + int(config.dagger_val_push_expert))
 
 
 def ppo_settings(config: DAPPOCheckpointConfig):
@@ -250,7 +255,7 @@ def training_metadata(summary: dict, out: Path) -> dict:
 
 def _dagger_metadata(summary: dict) -> dict:
     """Per candidate of the DAgger validation (BC, each chain's rounds): its score and corrections; the best
-    ones' scores on the further validation scenes too, and their ensembles'; the kept one."""
+    ones' scores on the further validation scenes too, their ensembles' and the push expert's; the kept one."""
     names = summary["dagger_candidates"]
     return {"dagger_val_pa_success": MetadataValue.json(dict(zip(names, (round(v, 3) for v in
                                                                       summary["dagger_val_pa_success"])))),
@@ -259,6 +264,8 @@ def _dagger_metadata(summary: dict) -> dict:
                if (again := summary.get("dagger_revalidated")) else {}),
             **({"dagger_ensembles": MetadataValue.json({k: round(v, 3) for k, v in ens.items()})}
                if (ens := summary.get("dagger_ensembles")) else {}),
+            **({"dagger_push_expert": MetadataValue.json({push["name"]: round(push["val_pa_success"], 3)})}
+               if (push := summary.get("dagger_push_expert")) else {}),
             "dagger_kept": summary["dagger_kept"]}
 
 

@@ -48,42 +48,10 @@ def _keep_torch_threads():
 
 
 @pytest.fixture(scope="module")
-def lh1(smoke_dpa, rag, tmp_path_factory):
+def lh1(task_data):
     """A real smoke LH_demo dataset of lh1 (two successful synthesized demos of a composer plan), its plan,
     and a freshly built policy."""
-    from maptca.planner.backends import BackendConfig
-    from maptca.planner.demo import DPASource, synthesize
-    from maptca.planner.lh_demo_io import write_lh_demos
-    from maptca.planner.planner import plan_request
-    from maptca.sim.nominal import planning_scene
-    from maptca.sim.tasks import TASKS, variant
-    from maptca.train.stages import TaskData, demo_horizon
-
-    embedder, index = rag
-    task, objects = variant("lh1")
-    reply = plan_request(TASKS[task].request, task, objects, index, embedder, BackendConfig()).reply
-    source = DPASource.load(smoke_dpa[0])
-    demos = []
-    for seed in range(11, 21):
-        demos.append(synthesize(task, objects, reply, source, seed=seed))
-        if sum(d.success for d in demos) == 2:
-            break
-    assert sum(d.success for d in demos) == 2, [d.pa_results for d in demos]
-    env = planning_scene(task, objects)
-    bodies = list(env.h.task_bodies)
-    env.close()
-    root = write_lh_demos(demos, tmp_path_factory.mktemp("lh_demo") / "maptca" / "lh_demo_lh1", "maptca/lh_demo_lh1",
-                          fps=25, request=TASKS[task].request, bodies=bodies,
-                          meta={"task": task, "objects": list(objects), "success_rate": 2 / len(demos),
-                                "tries": len(demos)})
-    data = TaskData("lh1", task, tuple(objects), reply, root, demo_horizon(root, 1.0))
-    episodes = load_lh_demo(root, task, data.horizon, data.pa_steps)
-    embeddings = embed_plan(reply, objects, embedder)
-    torch.manual_seed(0)
-    policy = build_policy(episodes, reply, embeddings, SIZES)
-    S, W = policy.config.max_plan_steps, policy.config.window
-    return SimpleNamespace(data=data, episodes=episodes, policy=policy, samples=to_samples(episodes, W, S),
-                           spec=data.env_spec(S), embedder=embedder)
+    return task_data("lh1", SIZES)
 
 
 def _assert_same_state(a: dict, b: dict) -> None:

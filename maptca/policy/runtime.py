@@ -67,6 +67,10 @@ class PolicyEnvSpec:
         objects = TASKS[self.task].scene_objects(self.objects)
         return dataclasses.replace(self, objects=objects, trained_objects=self.trained_objects or objects)
 
+    def with_va(self, config) -> "PolicyEnvSpec":
+        """The same env observed as the policy of `config` (its `TCAConfig`) was trained to see it."""
+        return dataclasses.replace(self, **va_options(config))
+
     def __call__(self) -> "PolicyEnv":   # a zero-argument env factory for VectorEnv
         return PolicyEnv(self)
 

@@ -22,6 +22,7 @@ from maptca.train.checkpoint import save_policy
 from maptca.train.dagger import Candidate, DAggerConfig, train_with_corrections
 from maptca.train.demos import split_episodes, to_samples
 from maptca.train.oracle import KeyposeOracle
+from maptca.train.push_expert import validate_push_expert
 from maptca.train.selection import revalidate_top, select_round, validate_ensembles
 from maptca.train.stages import (CURVES_FILE, METRICS_FILE, MLFLOW_RUN_FILE, POLICY_FILE, STATE_FILE, CheckpointEval,
                                  TaskData, eval_summary, load_demos, mlflow_run_id)
@@ -87,6 +88,16 @@ def _train_seed(setup: _SeedSetup, config: BCConfig, dagger: DAggerConfig, oracl
     return _SeedStage(policies, candidates, result, n_train, n_val)
 
 
+def _train_push_expert(data: TaskData, step_embeddings, sizes: dict, config: BCConfig, val_fraction: float,
+                       code_version: str, work_dir: Path, metrics, on_epoch_end) -> _SeedStage:
+    """BC at `config.seed` on the demos read with the pushing hands (`push_hands`), resumed from its own state
+    file in `work_dir`: the push expert (`maptca.train.push_expert`)."""
+    episodes, _ = load_demos(data, push_hands=True)
+    setup = _SeedSetup.make(data, episodes, step_embeddings, {**sizes, "push_hands": True}, config, val_fraction,
+                            code_version)
+    return _train_seed(setup, config, DAggerConfig(), [], None, work_dir, metrics, on_epoch_end)
+
+
 def fit_oracles(data: TaskData, train_eps: list, strokes: dict, dagger: DAggerConfig) -> list[KeyposeOracle]:
     """The keypose oracles of `dagger.oracles`, fitted on the training demos (none without DAgger rounds)."""
     return ([KeyposeOracle.fit(train_eps, data.pa_steps, data.bodies, kind, strokes=strokes)
@@ -109,7 +120,9 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
 
     With `dagger.val_top`, the checkpoint is the best of that many best candidates on the validation scenes and
     `dagger.val_more_episodes` more (`revalidate_top`); with `dagger.val_ensemble_sizes` too, an ensemble of the
-    best of them (`validate_ensembles`, `TCAEnsemble`) where it scores higher on those scenes.
+    best of them (`validate_ensembles`, `TCAEnsemble`) where it scores higher on those scenes; with
+    `dagger.val_push_expert`, on a plan with a free push, the best candidate with a BC policy that sees its
+    pushing hand on the pushes (`maptca.train.push_expert`), where that scores higher.
 
     `code_version`: the version of the code that trains (the asset's): every training's run key holds it, so a
     training's state is resumed, or a finished one reused, only by the same code; other code trains anew."""
@@ -172,7 +185,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
             run({"dagger/val_average_pa_success": score,
                  **({"dagger/val_all_average_pa_success": pooled[i]} if i in pooled else {})}, i)
         policy, kept_name, ensembles = policies[chosen], candidates[chosen].name, {}
-        best = pooled.get(chosen)
+        best, best_single, pooled_best = pooled.get(chosen), policies[chosen], chosen
         for members, ensemble, score in validate_ensembles(policies, pooled, spec, dagger, evaluation.cache_dir):
             name = "ensemble of " + " + ".join(candidates[i].name for i in members)
             ensembles[name] = score
@@ -180,14 +193,31 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
             if score > best:   # the single candidate's on a tie
                 # (chosen: the best member, whose seed's stage gives the summary's sample counts)
                 policy, kept_name, best, chosen = ensemble, name, score, members[0]
+        push_expert = {}
+        if dagger.val_push_expert and pooled and free and not (push_hands or hide_pushed):
+            offset = len(history)
+            log.info("BC stage %s: the push expert (BC with the pushing hands, seed %d)", data.partition, config.seed)
+            expert = _train_push_expert(data, step_embeddings, sizes, config, val_fraction, code_version,
+                                        work_dir / "push_expert", lambda row, epoch: run(row, offset + epoch),
+                                        None if on_epoch_end is None else (lambda e: on_epoch_end(offset + e)))
+            history += [{**row, "epoch": offset + row["epoch"], "push_expert": True}
+                        for row in expert.result.history]
+            routed, score = validate_push_expert(best_single, expert.policies[0], data.pa_steps, spec, dagger,
+                                                 evaluation.cache_dir)
+            name = f"{candidates[pooled_best].name} + push expert"
+            push_expert = {"name": name, "val_pa_success": score}
+            run({"dagger/val_push_expert_average_pa_success": score}, 0)
+            if score > best:
+                policy, kept_name, best, chosen = routed, name, score, pooled_best
         result, kept_stage = BCResult(history, resumed), owners[chosen]
-        ev = evaluation.run(policy, spec)
+        ev = evaluation.run(policy, spec.with_va(policy.config))
         summary = {"method": "bc", "partition": data.partition, "final": result.final, "history": result.history,
                    "eval": eval_summary(ev), "horizon": data.horizon, "train_samples": kept_stage.train_samples,
                    "val_samples": kept_stage.val_samples, "dagger_candidates": [c.name for c in candidates],
                    "dagger_corrections": [c.corrections for c in candidates], "dagger_val_pa_success": val_scores,
                    "dagger_revalidated": {candidates[i].name: score for i, score in pooled.items()},
-                   "dagger_ensembles": ensembles, "dagger_kept": kept_name, "params": params,
+                   "dagger_ensembles": ensembles, "dagger_push_expert": push_expert, "dagger_kept": kept_name,
+                   "params": params,
                    "mlflow_run_id": run.run_id, "resumed_from_epoch": result.resumed_from_epoch, "host": host_tags()}
         run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success(),
              "eval/sim_unstable_episodes": ev.unstable_episodes()},

@@ -59,10 +59,11 @@ def load_file(path: str | Path) -> dict[str, Any]:
 
 
 def policy_payload(policy: TCAPolicy | TCAEnsemble, meta: dict[str, Any]) -> dict[str, Any]:
-    """The policy file's contents; an ensemble's also name its member count (its members share the config) and
-    how it combines their commands."""
-    members = ({"members": len(policy.members), "combine": policy.combine} if isinstance(policy, TCAEnsemble)
-               else {})
+    """The policy file's contents; an ensemble's also name its members' configs, how it combines their commands
+    and, routed by plan step, its routes (in its weights: they are buffers)."""
+    members = ({"members": len(policy.members), "combine": policy.combine,
+                "member_configs": [c.to_dict() for c in policy.member_configs]}
+               if isinstance(policy, TCAEnsemble) else {})
     return {"format": FORMAT, "config": policy.config.to_dict(), **members,
             "state_dict": {k: v.detach().cpu() for k, v in policy.state_dict().items()}, "meta": meta}
 
@@ -81,8 +82,14 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[TCAPolicy | TCAE
     try:
         config = TCAConfig(**payload["config"])
         members = payload.get("members")
-        policy = (TCAEnsemble([TCAPolicy(config) for _ in range(members)], payload["combine"])
-                  if members is not None else TCAPolicy(config))
+        if members is None:
+            policy = TCAPolicy(config)
+        else:   # files written before members could differ (push_hands) hold the one config
+            configs = [TCAConfig(**c) for c in payload.get("member_configs", [payload["config"]] * members)]
+            state = payload["state_dict"]
+            policy = TCAEnsemble([TCAPolicy(c) for c in configs], payload["combine"],
+                                 state["routes"].tolist() if "routes" in state else (),
+                                 state["row_arms"].tolist() if "row_arms" in state else ())
         policy.load_state_dict(payload["state_dict"])
     except (TypeError, ValueError, RuntimeError, KeyError) as e:
         raise CheckpointError(f"policy file {str(path)!r} does not match this code's TCA policy "

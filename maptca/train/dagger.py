@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from maptca.eval.rollout import env_actions
 from maptca.policy.action import PER_ARM
-from maptca.policy.ensemble import COMBINE_RULES
+from maptca.policy.ensemble import BLEND_RULES
 from maptca.policy.features import WindowBuffer, active_row
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
@@ -67,6 +67,10 @@ class DAggerConfig:
     # val_ensemble_combine) runs the same scenes and is the checkpoint if it scores above the best single (): none)
     val_ensemble_sizes: tuple[int, ...] = ()
     val_ensemble_combine: str = "mean"   # how they combine their commands (`TCAEnsemble`: "mean" or "medoid")
+    # and, on a plan with a free push, a BC policy that sees its pushing hand (`TCAConfig.push_hands`, at the
+    # stage's seed) drives each free push of the best candidate (a `TCAEnsemble` routed by plan step) on the same
+    # scenes, the checkpoint if it scores above the rest (`maptca.train.push_expert`)
+    val_push_expert: bool = False
 
     def __post_init__(self):
         if self.rounds < 0:
@@ -78,6 +82,9 @@ class DAggerConfig:
             raise ValueError(f"DAggerConfig.val_top {self.val_top!r} needs validation scenes to rank the candidates "
                              f"and more to score the best on; got val_episodes {self.val_episodes!r}, "
                              f"val_more_episodes {self.val_more_episodes!r}")
+        if self.val_push_expert and not self.val_top:
+            raise ValueError("DAggerConfig.val_push_expert needs val_top (the push expert is scored on the "
+                             f"re-validation's scenes, against its best candidate); got val_top {self.val_top!r}")
         if not isinstance(self.val_ensemble_sizes, (list, tuple)):
             raise ValueError("DAggerConfig.val_ensemble_sizes must be a list or tuple; got "
                              f"{self.val_ensemble_sizes!r}")
@@ -87,8 +94,8 @@ class DAggerConfig:
             raise ValueError(f"DAggerConfig.val_ensemble_sizes must be distinct member counts from 2 to val_top "
                              f"({self.val_top!r}: the ensembles are of the re-validated candidates); got "
                              f"{list(self.val_ensemble_sizes)!r}")
-        if self.val_ensemble_combine not in COMBINE_RULES:
-            raise ValueError(f"DAggerConfig.val_ensemble_combine must be one of {COMBINE_RULES}; got "
+        if self.val_ensemble_combine not in BLEND_RULES:
+            raise ValueError(f"DAggerConfig.val_ensemble_combine must be one of {BLEND_RULES}; got "
                              f"{self.val_ensemble_combine!r}")
         for name in ("episodes", "num_envs", "stride", "demo_repeat"):
             if getattr(self, name) < 1:
