@@ -81,8 +81,9 @@ def task_data(smoke_dpa, rag, tmp_path_factory):
         if partition not in made:
             made[partition] = inputs(partition, scripted)
         data, episodes = made[partition]
+        embeddings = embed_plan(data.reply, data.objects, embedder)
         torch.manual_seed(0)
-        policy = build_policy(episodes, data.reply, embed_plan(data.reply, data.objects, embedder), sizes)
+        policy = build_policy(episodes, data.reply, embeddings, sizes)
         S, W = policy.config.max_plan_steps, policy.config.window
         return SimpleNamespace(data=data, episodes=episodes, policy=policy, samples=to_samples(episodes, W, S),
                                spec=data.env_spec(S), embedder=embedder)

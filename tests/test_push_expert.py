@@ -63,8 +63,7 @@ def test_a_by_step_ensemble_drives_each_arm_by_the_member_its_active_step_is_rou
     assert routed.config.push_hands and routed.config.va_dim == plain.config.va_dim + PUSH_HAND_FEATURES
     with torch.no_grad():
         mean, value = routed(s.va, s.progress, s.r_now)
-        by_plain = plain.normalize_action(plain.env_action(plain(s.va[..., :plain.config.va_dim], s.progress,
-                                                                 s.r_now)[0]))
+        by_plain = plain(s.va[..., :plain.config.va_dim], s.progress, s.r_now)[0]   # its own space: the first
         by_hands = routed.normalize_action(hands.env_action(hands(s.va, s.progress, s.r_now)[0]))
     active = s.progress[..., 1].numpy() > 0.5
     used = set()
@@ -73,7 +72,10 @@ def test_a_by_step_ensemble_drives_each_arm_by_the_member_its_active_step_is_rou
             mine = [i for i in range(S) if active[row, i] and arms[i] == arm]
             member = routes[mine[0]] if mine else 0
             used.add(member)
-            torch.testing.assert_close(mean[row, cols], (by_hands if member else by_plain)[row, cols])
+            if member:
+                torch.testing.assert_close(mean[row, cols], by_hands[row, cols])
+            else:   # to the last bit: where the candidate drives, the routed policy acts as the candidate alone
+                assert torch.equal(mean[row, cols], by_plain[row, cols]), (row, arm)
     assert used == {0, 1}   # the demos reach the push: both members drive some frames
     assert value.shape == (len(mean),)
     save_policy(routed, tmp_path / "routed.pt", {"method": "bc"})   # one file, members' configs and routes kept

@@ -110,9 +110,11 @@ class TCAEnsemble(nn.Module):
         """As `TCAPolicy.forward`: the members' env commands combined (`combine`), in the first member's
         normalised action space (B, A), and the mean of their values (B,)."""
         commands, values = [], []
-        for m in self.members:
+        for i, m in enumerate(self.members):
             mean, value = m(va[..., :m.config.va_dim], progress, r_now)   # without the hands it has no use for
-            commands.append(self.normalize_action(m.env_action(mean)))
+            # the first member's mean is in its own space already: converted there and back, it would differ in
+            # the last bits, and a closed loop makes episodes of that (a routed arm would not act as the member)
+            commands.append(mean if i == 0 else self.normalize_action(m.env_action(mean)))
             values.append(value)
         z = torch.stack(commands)   # (members, B, A)
         value = torch.stack(values).mean(0)
