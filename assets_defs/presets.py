@@ -33,7 +33,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                                      "eval_episodes": 25, "eval_envs": 25, "dagger_rounds": 1,
                                      "dagger_stall_factors": [1.5, None],
                                      "dagger_oracles": ["plain", "grasps", "grasps+place"], "extra_seeds": [1, 2],
-                                     "dagger_val_top": 3}},
+                                     "dagger_val_top": 3, "dagger_val_push_expert": True}},
         "dappo_checkpoint": {"config": {"iterations": 5, "num_envs": 8, "eval_episodes": 25, "eval_envs": 25,
                                         "val_episodes": 25}},
     }},
