@@ -59,11 +59,12 @@ def test_dagger_is_map_tcas_at_the_default_preset_and_the_baselines_train_as_pub
     dagger = dagger_settings(bc)
     assert bc.dagger_rounds == 1 and dagger.chains == [(cap, oracle) for oracle in ("plain", "grasps", "grasps+place")
                                                        for cap in (1.5, None)]
-    # and the kept candidate's chain again at seeds 1 and 2: BC and its round at each
-    assert bc.extra_seeds == [1, 2] and dagger_trainings(bc) == 7 + 2 * 2
+    # and the kept candidate's chain again at seeds 1 and 2: BC and its round at each; then the push expert's BC
+    assert bc.extra_seeds == [1, 2] and dagger.val_push_expert and dagger_trainings(bc) == 7 + 2 * 2 + 1
     for name in ("tca_checkpoint", "damat_checkpoint"):
         baseline = BaselineCheckpointConfig(**ops[name]["config"]).bc
         assert baseline.dagger_rounds == 0 and baseline.extra_seeds == [] and dagger_trainings(baseline) == 1, name
+        assert not dagger_settings(baseline).val_push_expert, name
         assert dagger_settings(baseline).chains == [(1.5, "plain")], name
     assert BCCheckpointConfig(**run_config("smoke")["ops"]["bc_checkpoint"]["config"]).dagger_rounds == 0
 
