@@ -185,7 +185,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
             run({"dagger/val_average_pa_success": score,
                  **({"dagger/val_all_average_pa_success": pooled[i]} if i in pooled else {})}, i)
         policy, kept_name, ensembles = policies[chosen], candidates[chosen].name, {}
-        best, best_single, pooled_best = pooled.get(chosen), policies[chosen], chosen
+        best, single = pooled.get(chosen), chosen   # the best single candidate, whatever an ensemble replaces it by
         for members, ensemble, score in validate_ensembles(policies, pooled, spec, dagger, evaluation.cache_dir):
             name = "ensemble of " + " + ".join(candidates[i].name for i in members)
             ensembles[name] = score
@@ -202,13 +202,13 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
                                         None if on_epoch_end is None else (lambda e: on_epoch_end(offset + e)))
             history += [{**row, "epoch": offset + row["epoch"], "push_expert": True}
                         for row in expert.result.history]
-            routed, score = validate_push_expert(best_single, expert.policies[0], data.pa_steps, spec, dagger,
+            routed, score = validate_push_expert(policies[single], expert.policies[0], data.pa_steps, spec, dagger,
                                                  evaluation.cache_dir)
-            name = f"{candidates[pooled_best].name} + push expert"
+            name = f"{candidates[single].name} + push expert"
             push_expert = {"name": name, "val_pa_success": score}
             run({"dagger/val_push_expert_average_pa_success": score}, 0)
             if score > best:
-                policy, kept_name, best, chosen = routed, name, score, pooled_best
+                policy, kept_name, best, chosen = routed, name, score, single
         result, kept_stage = BCResult(history, resumed), owners[chosen]
         ev = evaluation.run(policy, spec.with_va(policy.config))
         summary = {"method": "bc", "partition": data.partition, "final": result.final, "history": result.history,

@@ -13,13 +13,13 @@ import logging
 from collections.abc import Sequence
 from pathlib import Path
 
-from maptca.eval.rollout import evaluate_policy
 from maptca.policy.ensemble import TCAEnsemble
 from maptca.policy.features import push_rows
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.robot import ARMS
 from maptca.train.dagger import DAggerConfig
+from maptca.train.selection import score_on_revalidation
 
 log = logging.getLogger(__name__)
 
@@ -47,8 +47,6 @@ def validate_push_expert(best: TCAPolicy, expert: TCAPolicy, pa_steps: Sequence,
     the env of the plain policies (the ensemble runs it with the pushing hands in its frame)."""
     routes, row_arms = push_routes(pa_steps, best.config.max_plan_steps)
     routed = TCAEnsemble([best, expert], "by_step", routes, row_arms)
-    seeds = list(dagger.val_seeds) + list(dagger.more_val_seeds)
-    score = evaluate_policy(routed, spec.with_va(routed.config), seeds, num_envs=dagger.num_envs,
-                            num_workers=num_workers, progress=False, cache_dir=cache_dir).average_pa_success()
-    log.info("Push expert on the pushes of the best candidate (%d scenes): %.3f", len(seeds), score)
+    score = score_on_revalidation(routed, spec, dagger, cache_dir, num_workers)
+    log.info("Push expert on the pushes of the best candidate: %.3f", score)
     return routed, score

@@ -83,7 +83,6 @@ def validate_ensembles(policies: Sequence[TCAPolicy], pooled: dict[int, float], 
     candidates' own scores include the 25 scenes they were picked on, so an ensemble has to beat a score that
     runs high."""
     ranked = sorted(pooled, key=lambda i: (-pooled[i], i))
-    seeds = list(dagger.val_seeds) + list(dagger.more_val_seeds)
     out = []
     for k in dagger.val_ensemble_sizes:
         if k > len(ranked):
@@ -91,9 +90,18 @@ def validate_ensembles(policies: Sequence[TCAPolicy], pooled: dict[int, float], 
             continue
         members = ranked[:k]
         ensemble = TCAEnsemble([policies[i] for i in members], dagger.val_ensemble_combine)
-        score = evaluate_policy(ensemble, spec, seeds, num_envs=dagger.num_envs, num_workers=num_workers,
-                                progress=False, cache_dir=cache_dir).average_pa_success()
-        log.info("DAgger ensemble of policies %s (%d scenes): %.3f, the best of them alone %.3f", members,
-                 len(seeds), score, pooled[members[0]])
+        score = score_on_revalidation(ensemble, spec, dagger, cache_dir, num_workers)
+        log.info("DAgger ensemble of policies %s: %.3f, the best of them alone %.3f", members, score,
+                 pooled[members[0]])
         out.append((members, ensemble, score))
     return out
+
+
+def score_on_revalidation(policy, spec: PolicyEnvSpec, dagger: DAggerConfig, cache_dir: Path | None = None,
+                          num_workers: int | None = None) -> float:
+    """`policy`'s average PA success on the scenes `revalidate_top`'s scores are pooled over (the validation's
+    and the more ones), in the env of its own VA (`PolicyEnvSpec.with_va`): what a policy built from the
+    re-validated candidates must beat them on."""
+    seeds = list(dagger.val_seeds) + list(dagger.more_val_seeds)
+    return evaluate_policy(policy, spec.with_va(policy.config), seeds, num_envs=dagger.num_envs,
+                           num_workers=num_workers, progress=False, cache_dir=cache_dir).average_pa_success()
