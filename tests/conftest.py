@@ -54,7 +54,7 @@ def task_data(smoke_dpa, rag, tmp_path_factory):
     from maptca.train.stages import TaskData, demo_horizon
 
     embedder, index = rag
-    made = {}   # partition -> (TaskData, episodes): the demos synthesized once a session
+    made = {}   # (partition, scripted) -> (TaskData, episodes, plan embeddings): made once a session
 
     def inputs(partition: str, scripted: bool):
         task, objects = variant(partition)
@@ -75,13 +75,12 @@ def task_data(smoke_dpa, rag, tmp_path_factory):
                               meta={"task": task, "objects": list(objects), "success_rate": 2 / len(demos),
                                     "tries": len(demos)})
         data = TaskData(partition, task, tuple(objects), reply, root, demo_horizon(root, 1.0))
-        return data, load_lh_demo(root, task, data.horizon, data.pa_steps)
+        return data, load_lh_demo(root, task, data.horizon, data.pa_steps), embed_plan(reply, objects, embedder)
 
     def build(partition: str, sizes: dict, scripted: bool = False):
-        if partition not in made:
-            made[partition] = inputs(partition, scripted)
-        data, episodes = made[partition]
-        embeddings = embed_plan(data.reply, data.objects, embedder)
+        if (partition, scripted) not in made:
+            made[partition, scripted] = inputs(partition, scripted)
+        data, episodes, embeddings = made[partition, scripted]
         torch.manual_seed(0)
         policy = build_policy(episodes, data.reply, embeddings, sizes)
         S, W = policy.config.max_plan_steps, policy.config.window
