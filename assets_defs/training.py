@@ -80,6 +80,9 @@ class BCCheckpointConfig(_TrainingConfig):
     push_hands: bool = Field(default=False, description="the VA frame holds the hand of each arm that pushes while "
                              "it pushes (a push is a path the objects do not show; elsewhere the hand teaches "
                              "\"target = here\")")
+    release_hands: bool = Field(default=False, description="the VA frame holds the closure of each arm's hand while "
+                                "it releases into a tray or a drawer (the demos open the hand part-way there, rise "
+                                "and then open fully: phases the objects do not show)")
     hide_pushed: bool = Field(default=False, description="the VA frame hides the poses of what a free push moves "
                               "(the drawer and the items in it, the tray and its fruit) while it pushes, and the "
                               "demos' push frames are labelled with one demo's path: the push follows a path in "
@@ -117,6 +120,10 @@ class BCCheckpointConfig(_TrainingConfig):
     dagger_val_ensemble_combine: Literal["mean", "medoid"] = Field(
         default="mean", description="how an ensemble combines its members' commands: their mean, or per arm the "
         "command of the member nearest the others (\"medoid\")")
+    dagger_label_gentle_releases: bool = Field(default=True, description="the DAgger oracles label the releases "
+                                               "into a tray or a drawer (the demos let go there gently: open "
+                                               "part-way, rise, open fully; the oracle opens in place); false: "
+                                               "their frames come from the demos alone")
     dagger_val_push_expert: bool = Field(default=False, description="on a plan with a free push (a drawer, a "
                                          "tray), a BC policy that sees its pushing hand (push_hands) drives each "
                                          "free push of the best re-validated candidate; scored on the same scenes, "
@@ -178,7 +185,7 @@ def bc_settings(config: BCCheckpointConfig, **sizes):
     bc = BCConfig(epochs=config.epochs, batch_size=config.batch_size, lr=config.lr, obs_noise=config.obs_noise,
                   ema_decay=config.ema_decay, seed=config.seed, device=config.device, threads=config.threads)
     return bc, {"window": config.window, "d_model": config.d_model, "n_heads": config.n_heads,
-                "lh_layers": config.lh_layers, "push_hands": config.push_hands,
+                "lh_layers": config.lh_layers, "push_hands": config.push_hands, "release_hands": config.release_hands,
                 "hide_pushed": config.hide_pushed, **sizes}
 
 
@@ -193,7 +200,8 @@ def dagger_settings(config: BCCheckpointConfig):
                         val_top=config.dagger_val_top, val_more_episodes=config.dagger_val_more_episodes,
                         val_ensemble_sizes=config.dagger_val_ensembles,
                         val_ensemble_combine=config.dagger_val_ensemble_combine,
-                        val_push_expert=config.dagger_val_push_expert)
+                        val_push_expert=config.dagger_val_push_expert,
+                        label_gentle_releases=config.dagger_label_gentle_releases)
 
 
 def dagger_trainings(config: BCCheckpointConfig) -> int:

@@ -135,6 +135,71 @@ def test_the_va_frame_holds_a_hand_only_while_its_arm_is_on_a_push():
         VAFeatures("lh2", 3, 100, push_rows=[[8]])
 
 
+def test_the_va_frame_holds_a_hands_closure_only_while_its_arm_releases():
+    """With release rows, each arm's hand closure (0 at HAND_OPEN, 1 at HAND_CLOSED) while that arm's release is
+    active, zeros otherwise, before the pushing hands (which a push expert's ensemble cuts off the end)."""
+    from maptca.policy.features import VAFeatures, hand_closure, push_rows, gentle_release_rows
+    from maptca.sim.plans import reference_plan
+    from maptca.sim.robot import ARMS, HAND_CLOSED, HAND_OPEN, hand_slice
+
+    assert hand_closure(HAND_OPEN) == pytest.approx(0.0) and hand_closure(HAND_CLOSED) == pytest.approx(1.0)
+    assert hand_closure((HAND_OPEN + 2 * HAND_CLOSED) / 3) == pytest.approx(2 / 3)
+    plan = reference_plan("lh4")
+    rows = gentle_release_rows(plan)
+    assert [[plan[i].key for i in r] for r in rows] == [["left/release/obj_a"], ["right/release/obj_b"]]
+    assert gentle_release_rows(reference_plan("lh1")) == [[], []]   # into a bowl: let go where the hand is
+    va = VAFeatures("lh4", 3, 100, release_rows=rows, push_rows=push_rows(plan))
+    plain, pushing = VAFeatures("lh4", 3, 100), VAFeatures("lh4", 3, 100, push_rows=push_rows(plan))
+    assert va.dim == plain.dim + 8 == pushing.dim + 2 and va.physical_mask()[plain.dim:plain.dim + 2].all()
+    state = np.zeros(88)
+    state[hand_slice("left")] = HAND_CLOSED
+    state[hand_slice("right")] = (HAND_OPEN + HAND_CLOSED) / 2
+    pose, clock = np.arange(21, dtype=float), np.zeros(2)
+    progress = np.zeros((len(plan), 3))
+    progress[0, 1] = progress[4, 1] = 1.0    # both arms grasping: no release
+    f = va.frame(state, pose, 5, clock, progress)
+    np.testing.assert_array_equal(f[:plain.dim], plain.frame(state, pose, 5, clock))
+    np.testing.assert_array_equal(f[plain.dim:plain.dim + 2], np.zeros(2))
+    progress[4, 1], progress[rows[1][0], 1] = 0.0, 1.0   # the right arm releases, the left still grasps
+    f = va.frame(state, pose, 5, clock, progress)
+    np.testing.assert_allclose(f[plain.dim:plain.dim + 2], [0.0, 0.5], atol=1e-6)
+    np.testing.assert_array_equal(f[plain.dim + 2:], pushing.frame(state, pose, 5, clock, progress)[plain.dim:])
+    progress[0, 1], progress[rows[0][0], 1] = 0.0, 1.0   # and the left
+    assert va.frame(state, pose, 5, clock, progress)[plain.dim + ARMS.index("left")] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="progress is required with release_rows"):
+        va.frame(state, pose, 5, clock)
+    with pytest.raises(ValueError, match="release_rows must hold one list of plan rows per arm"):
+        VAFeatures("lh4", 3, 100, release_rows=[[7]])
+
+
+def test_the_policy_env_and_the_demos_show_the_releasing_hand_alike(task_data):
+    """A policy env with release_hands frames its observation as load_lh_demo frames the demos with it: two entries
+    more, zero until an arm releases; in the demos (lh2's, into the drawer) each arm's entry rises from zero when
+    its release begins (the hand still closed on the object) and falls as the hand opens."""
+    from maptca.policy.features import gentle_release_rows
+    from maptca.policy.runtime import PolicyEnv
+    from maptca.train.demos import load_lh_demo
+
+    d = task_data("lh2", SIZES, scripted=True).data
+    spec = d.env_spec(16)
+    plain, env = PolicyEnv(spec), PolicyEnv(dataclasses.replace(spec, release_hands=True))
+    episodes = load_lh_demo(d.lh_demo_root, d.task, d.horizon, d.pa_steps, release_hands=True)
+    try:
+        obs, _ = env.reset(seed=1)
+        F = plain.observation_space["va"].shape[0]
+        assert obs["va"].shape == (F + 2,) == episodes[0].va.shape[1:]
+        np.testing.assert_array_equal(obs["va"][F:], np.zeros(2))
+    finally:
+        env.close()
+        plain.close()
+    for e in episodes:
+        for k, rows in enumerate(gentle_release_rows(d.pa_steps)):
+            on = e.progress[:, rows[0], 1] > 0.5
+            closure = e.va[:, F + k]
+            assert on.any() and np.all(closure[~on] == 0.0)
+            assert closure[on][0] > 0.6 and closure[on].min() < closure[on][0] - 0.05
+
+
 def test_the_policy_env_shows_the_pushing_hand_once_its_push_is_the_arms_step():
     """lh2's policy env with push_hands: zeros in the hands' place while the right arm is on its grasp, its grasp
     site (the oracle's ``hands``) once every step before its drawer push has latched."""
@@ -699,6 +764,46 @@ def test_keypose_oracle_gives_back_the_demos_rest_pose_and_opens_where_the_demos
                 assert last[10 * k + 9] == 0.0, i
             else:
                 assert block[9] == 1.0
+
+
+def test_an_oracle_for_a_policy_that_sees_its_releasing_hand_leaves_the_releases_to_the_demos(lh1):
+    """Its releases left to the demos (`leave`): no release label (a frame of an arm on its release is NaN for that
+    arm), every other step's label as with them, and another identity (the corrections' run keys differ)."""
+    from maptca.policy.features import active_row
+    from maptca.train.demos import body_names
+    from maptca.train.oracle import KeyposeOracle
+
+    steps, with_releases = _oracle(lh1, "grasps")
+    released = [i for i, s in enumerate(steps) if s.pa == "release"]
+    without = KeyposeOracle.fit(lh1.episodes, steps, body_names(lh1.data.lh_demo_root), "grasps", leave=released)
+    assert released and set(with_releases.labels) - set(without.labels) == set(released)
+    assert without.identity != with_releases.identity and "release" not in without.identity
+    e = lh1.episodes[0]
+    for i in released:
+        arm = steps[i].arm
+        t = next(t for t, p in enumerate(e.progress) if active_row(p, without.rows[arm]) == i)
+        k = ["left", "right"].index(arm)
+        assert np.isfinite(with_releases.label(e.va[t], e.progress[t], {})[10 * k:10 * k + 10]).all()
+        label = without.label(e.va[t], e.progress[t], {j: without.anchor(j, e.va[t]) for j in without.labels})
+        assert label is None or np.isnan(label[10 * k:10 * k + 10]).all()
+
+
+def test_the_stages_oracles_leave_only_the_releases_into_a_tray_or_a_drawer_to_the_demos(lh1, task_data):
+    """label_gentle_releases=False: lh2's oracles (both fruits let go into the drawer) label no release, lh1's (into
+    a bowl) the same steps as with it; at True both label every release. The chains' run keys tell the two apart
+    by the oracle's identity (what it labels), so the field itself stays out of them."""
+    from maptca.train.bc_stage import fit_oracles
+    from maptca.train.dagger import DAggerConfig
+
+    lh2 = task_data("lh2", SIZES, scripted=True)
+    for t, gentle in ((lh2, True), (lh1, False)):
+        releases = {i for i, s in enumerate(t.data.pa_steps) if s.pa == "release"}
+        for label in (True, False):
+            dagger = DAggerConfig(rounds=1, oracles=("plain", "grasps"), label_gentle_releases=label)
+            for oracle in fit_oracles(t.data, t.episodes, {}, dagger):
+                left = releases - set(oracle.labels)
+                assert left == (releases if gentle and not label else set()), (t.data.partition, label)
+    assert DAggerConfig(label_gentle_releases=False).chain_fields(1.5) == DAggerConfig().chain_fields(1.5)
 
 
 def test_keypose_oracle_leaves_an_arm_stalled_on_its_step_unlabelled(lh1):
@@ -1268,20 +1373,40 @@ def test_bc_stage_without_dagger_validates_bc_at_each_extra_seed(lh1, tmp_path):
     assert summary["dagger_kept"] == summary["dagger_candidates"][int(np.argmax(summary["dagger_val_pa_success"]))]
 
 
-def test_bc_stage_shows_no_hand_and_hides_nothing_on_a_plan_without_a_free_push(lh1, tmp_path):
-    """lh1 has no push: push_hands and hide_pushed asked for change neither its policy's VA nor its run keys."""
+def test_bc_stage_shows_the_releasing_hands_on_a_plan_with_gentle_releases(task_data, tmp_path):
+    """release_hands on lh2 (both fruits let go into the drawer): the policy's VA has each hand's closure (two
+    entries more than the plain demos'), its params say so, and its check ran in an env that frames it alike."""
     from maptca.tracking import Tracker
     from maptca.train.checkpoint import load_policy
     from maptca.train.bc_stage import run_bc_stage
     from maptca.train.stages import POLICY_FILE, CheckpointEval
 
-    summary = run_bc_stage(lh1.data, {**SIZES, "push_hands": True, "hide_pushed": True},
+    lh2 = task_data("lh2", SIZES, scripted=True)
+    summary = run_bc_stage(lh2.data, {**SIZES, "release_hands": True},
+                           BCConfig(epochs=1, batch_size=128, threads=1), 0.5, tmp_path / "out", tmp_path / "work",
+                           Tracker(tmp_path / "mlflow", "maptca/lh2"), {}, CheckpointEval(1, 10_000, num_envs=1),
+                           lh2.embedder)
+    policy, _ = load_policy(tmp_path / "out" / POLICY_FILE)
+    assert policy.config.release_hands and summary["params"]["tca.release_hands"] is True
+    assert policy.config.va_dim == lh2.episodes[0].va.shape[1] + 2
+    assert summary["eval"]["episodes"] == 1
+
+
+def test_bc_stage_shows_no_hand_and_hides_nothing_on_a_plan_without_a_free_push(lh1, tmp_path):
+    """lh1 has no push, and lets go into a bowl: push_hands, hide_pushed and release_hands asked for change neither
+    its policy's VA nor its run keys."""
+    from maptca.tracking import Tracker
+    from maptca.train.checkpoint import load_policy
+    from maptca.train.bc_stage import run_bc_stage
+    from maptca.train.stages import POLICY_FILE, CheckpointEval
+
+    summary = run_bc_stage(lh1.data, {**SIZES, "push_hands": True, "hide_pushed": True, "release_hands": True},
                            BCConfig(epochs=1, batch_size=128, threads=1), 0.5, tmp_path / "out", tmp_path / "work",
                            Tracker(tmp_path / "mlflow", "maptca/lh1"), {}, CheckpointEval(1, 10_000, num_envs=1),
                            lh1.embedder)
     policy, _ = load_policy(tmp_path / "out" / POLICY_FILE)
-    assert not policy.config.push_hands and not policy.config.hide_pushed
-    assert not {"tca.push_hands", "tca.hide_pushed"} & set(summary["params"])
+    assert not policy.config.push_hands and not policy.config.hide_pushed and not policy.config.release_hands
+    assert not {"tca.push_hands", "tca.hide_pushed", "tca.release_hands"} & set(summary["params"])
     assert policy.config.va_dim == lh1.episodes[0].va.shape[1]
 
 

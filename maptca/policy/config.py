@@ -27,6 +27,8 @@ class TCAConfig:
         push_hands: the VA frame holds the hand of each arm that pushes while it pushes
             (`maptca.policy.features.VAFeatures`); its env and its demos are featurised to match.
         hide_pushed: the VA frame hides the poses of what a free push moves while it pushes (`pushed_bodies`).
+        release_hands: the VA frame holds the closure of each arm's hand while it releases into a tray or a drawer
+            (`VAFeatures`, `gentle_release_rows`).
     """
 
     va_dim: int
@@ -47,6 +49,7 @@ class TCAConfig:
     use_context: bool = True
     push_hands: bool = False
     hide_pushed: bool = False
+    release_hands: bool = False
 
     def __post_init__(self):
         positive = ("va_dim", "action_dim", "plan_token_dim", "progress_dim", "max_plan_steps", "demo_tokens",
@@ -70,8 +73,9 @@ class TCAConfig:
 
     def to_dict(self) -> dict:
         out = asdict(self)
-        for name in ("push_hands", "hide_pushed"):   # added later: left out at their defaults, so that older run
-            if not out[name]:                         # keys and files still hold
+        # added later: left out at their defaults, so that older run keys and files still hold
+        for name in ("push_hands", "hide_pushed", "release_hands"):
+            if not out[name]:
                 del out[name]
         return out
 

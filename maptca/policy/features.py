@@ -6,8 +6,9 @@ loss) and from the live env (online, for DA-PPO and evaluation):
   ``robot_state`` also the robot's 44 joint positions and velocities, each hand's grasp-site pose by forward
   kinematics and each body's position relative to each hand. The robot state is off by default: the policy's
   action is an absolute hand target, and a cloned policy that sees where its hand is learns to copy it
-  ("target = here"), so its hands stall (measured in the README). With ``push_rows`` the frame ends with each
-  arm's grasp-site position while the arm is on a push, zeros otherwise (`VAFeatures`).
+  ("target = here"), so its hands stall (measured in the README). With ``release_rows`` each arm's hand
+  closure while the arm is on a release into a tray or a drawer, zeros otherwise; with ``push_rows`` the frame
+  ends with each arm's grasp-site position while the arm is on a push, zeros otherwise (`VAFeatures`).
 - LH_plan tokens (S, P): per plan step the Sentence-BERT embedding of its language ("grasp the apple with the
   left hand"), the arm, the PA, as one-hots.
 - plan progress (S, 3): R_LLM(o_t) per step (`RewardLLM.progress`: done, active, shaped term).
@@ -26,8 +27,9 @@ from maptca.planner.schema import PlannerReply
 from maptca.sim.ik import ArmIK
 from maptca.sim.objects import CATALOGUE
 from maptca.sim.predicates import PA_NAMES
-from maptca.sim.robot import ARMS, arm_slice
+from maptca.sim.robot import ARMS, HAND_CLOSED, HAND_OPEN, arm_slice, hand_slice
 from maptca.sim.scene import compile_scene
+from maptca.sim.targets import MOVABLE_CONTAINERS
 
 SLOTS = ("obj_a", "obj_b")
 QVEL_SCALE = 0.1   # joint velocities are an order of magnitude larger than positions
@@ -91,8 +93,17 @@ class VAFeatures:
 
     def __init__(self, task: str, n_bodies: int, horizon: int, robot_state: bool = False,
                  unoriented: Sequence[int] = (), push_rows: Sequence[Sequence[int]] | None = None,
-                 hidden: Mapping[int, Sequence[int]] | None = None):
+                 hidden: Mapping[int, Sequence[int]] | None = None,
+                 release_rows: Sequence[Sequence[int]] | None = None):
         """`unoriented`: indices of the bodies whose orientation is left out (`unoriented_bodies`).
+        `release_rows`: per arm (`ARMS` order), the plan rows of its gentle releases (`gentle_release_rows`);
+        given, the frame holds each arm's hand closure (`hand_closure`) while one of them is active, zeros
+        otherwise. Why: the demos' release into a tray or a drawer opens the hand to 2/3 at the bottom, then rises
+        with the object still in it and only then opens fully (`ScriptedOperator._let_go`); the objects barely
+        move while the hand opens, so without the hand's closure the frames before and after the opening look
+        alike, and the cloned hand opened part-way, closed again and held on (docs/experiments.md, "lh4's second
+        release"). The signal is small where the fingers wrap the object (lh4's demos: 0.74-0.81 held, 0.82
+        opened to 2/3, about 0.3 fully open); a non-zero entry also says that the arm is on such a release.
         `push_rows`: per arm (`ARMS` order), the plan rows of its free pushes (`push_rows`); given, the frame ends with
         each arm's grasp-site position (6,) while one of them is active, zeros otherwise. Why: a push is a path
         through phases the objects do not show (over the handle, down behind it, through it); without its hand
@@ -122,6 +133,10 @@ class VAFeatures:
         if push_rows is not None and len(push_rows) != len(ARMS):
             raise ValueError(f"push_rows must hold one list of plan rows per arm ({len(ARMS)}); got {push_rows!r}")
         self.push_rows = None if push_rows is None else [frozenset(r) for r in push_rows]
+        if release_rows is not None and len(release_rows) != len(ARMS):
+            raise ValueError(f"release_rows must hold one list of plan rows per arm ({len(ARMS)}); got "
+                             f"{release_rows!r}")
+        self.release_rows = None if release_rows is None else [frozenset(r) for r in release_rows]
         self.hidden = {int(i): sorted(set(b)) for i, b in (hidden or {}).items() if len(b)}
         if any(not 0 <= b < n_bodies for bs in self.hidden.values() for b in bs):
             raise ValueError(f"hidden bodies must be in [0, {n_bodies}); got {dict(hidden)!r}")
@@ -130,6 +145,7 @@ class VAFeatures:
             self.fk = {arm: ArmIK(model, arm) for arm in ARMS}
         self.n_bodies, self.horizon = n_bodies, horizon
         self.dim = (7 * n_bodies + 1 + len(ARMS) + (88 + 2 * 9 + 2 * 3 * n_bodies if robot_state else 0)
+                    + (len(ARMS) if release_rows is not None else 0)
                     + (3 * len(ARMS) if push_rows is not None else 0) + len(self.hidden))
 
     def physical_mask(self) -> np.ndarray:
@@ -143,7 +159,8 @@ class VAFeatures:
     def frame(self, state: np.ndarray, env_state: np.ndarray, t: int, clock: np.ndarray,
               progress: np.ndarray | None = None) -> np.ndarray:
         """(F,) from state (88,) = qpos, qvel of the robot, env_state (7 n,) = body poses, step t, the phase
-        clock (2,) and, with `push_rows` or `hidden`, the plan progress (S, 3) that says which step each arm is on."""
+        clock (2,) and, with `release_rows`, `push_rows` or `hidden`, the plan progress (S, 3) that says which step
+        each arm is on."""
         if self._any_fixed:
             env_state = np.where(self._fixed, self._fixed_value, env_state)
         if self.hidden:
@@ -164,6 +181,11 @@ class VAFeatures:
                 hands += [p, R[:, 0], R[:, 2]]
                 rel.append((body_pos - p).reshape(-1))
             parts += [state[:44], QVEL_SCALE * state[44:], *hands, *rel]
+        if self.release_rows is not None:
+            if progress is None:
+                raise ValueError("VAFeatures.frame: progress is required with release_rows")
+            parts.append([hand_closure(state[hand_slice(arm)]) if any(progress[i, 1] > 0.5 for i in rows) else 0.0
+                          for arm, rows in zip(ARMS, self.release_rows)])
         if self.push_rows is not None:
             if progress is None:
                 raise ValueError("VAFeatures.frame: progress is required with push_rows")
@@ -194,6 +216,24 @@ def pushing_hand(frame: np.ndarray, arm: int) -> np.ndarray:
     3 x len(ARMS) entries, zeros while the arm is not pushing."""
     start = frame.shape[-1] - 3 * len(ARMS) + 3 * arm
     return frame[..., start:start + 3]
+
+
+def hand_closure(hand_qpos: np.ndarray) -> float:
+    """How far a hand's 16 joints (`HAND_JOINTS` order) are along the synergy from `HAND_OPEN` (0) to `HAND_CLOSED`
+    (1): the projection of the posture on that line (a hand wrapped round an object stops short of 1)."""
+    return float(np.dot(np.asarray(hand_qpos, float) - HAND_OPEN, _SYNERGY) / _SYNERGY_NORM2)
+
+
+_SYNERGY = HAND_CLOSED - HAND_OPEN
+_SYNERGY_NORM2 = float(np.dot(_SYNERGY, _SYNERGY))
+
+
+def gentle_release_rows(steps: Sequence) -> list[list[int]]:
+    """Per arm (`ARMS` order), the plan rows of its releases into a container that slides (`MOVABLE_CONTAINERS`:
+    a tray, a drawer), which the demos let go of in phases (`steps`: the env's `PAStep`s). A release into a bowl
+    opens the hand where it is: nothing for the closure to tell apart."""
+    return [[i for i, s in enumerate(steps) if s.arm == arm and s.pa == "release" and s.target in MOVABLE_CONTAINERS]
+            for arm in ARMS]
 
 
 def push_rows(steps: Sequence) -> list[list[int]]:

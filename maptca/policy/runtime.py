@@ -21,7 +21,7 @@ from maptca.planner.reward import RewardLLM, to_pa_steps
 from maptca.policy.action import ACTION_DIM, command_from_action
 from maptca.planner.schema import PlannerReply
 from maptca.policy.features import (PhaseClock, VAFeatures, pad_progress, push_rows, pushed_bodies,
-                                    unoriented_bodies)
+                                    gentle_release_rows, unoriented_bodies)
 from maptca.sim.env import BimanualEnv, EnvConfig
 from maptca.sim.robot import ARMS
 from maptca.sim.tasks import TASKS
@@ -40,6 +40,8 @@ class PolicyEnvSpec:
         robot_state: the VA frame includes the robot's joints and hand poses (`VAFeatures`).
         push_hands: the VA frame includes each arm's hand position while it is on a push (`VAFeatures`).
         hide_pushed: the VA frame hides what a free push moves while it pushes (`pushed_bodies`).
+        release_hands: the VA frame includes each arm's hand closure while it releases into a tray or a drawer
+            (`VAFeatures`).
         trained_objects: the objects of the scene the policy was trained on, which decide whose orientation its
             VA frame leaves out (`unoriented_bodies`); () = `objects`. A seen task's policy evaluated on unseen
             objects reads the frame it was trained on: lh1's policy, trained on spheres, sees no orientation
@@ -55,6 +57,7 @@ class PolicyEnvSpec:
     push_hands: bool = False
     hide_pushed: bool = False
     trained_objects: tuple[str, ...] = ()
+    release_hands: bool = False
 
     def __post_init__(self):
         if self.horizon < 1:
@@ -77,7 +80,8 @@ class PolicyEnvSpec:
 
 def va_options(config) -> dict:
     """The VA options a policy was trained with (its `TCAConfig`), as the `PolicyEnvSpec` fields that run it."""
-    return {"push_hands": config.push_hands, "hide_pushed": config.hide_pushed}
+    return {"push_hands": config.push_hands, "hide_pushed": config.hide_pushed,
+            "release_hands": config.release_hands}
 
 
 class PolicyEnv(gym.Env):
@@ -99,7 +103,8 @@ class PolicyEnv(gym.Env):
         self.va = VAFeatures(spec.task, len(bodies), spec.horizon, spec.robot_state,
                              unoriented_bodies(bodies, spec.resolved().trained_objects),
                              push_rows(self.env.plan) if spec.push_hands else None,
-                             pushed_bodies(self.env.plan, bodies) if spec.hide_pushed else None)
+                             pushed_bodies(self.env.plan, bodies) if spec.hide_pushed else None,
+                             gentle_release_rows(self.env.plan) if spec.release_hands else None)
         self.clock = PhaseClock([s.arm for s in self.env.plan])
         self.observation_space = gym.spaces.Dict({
             "va": gym.spaces.Box(-np.inf, np.inf, (self.va.dim,), np.float32),

@@ -9,6 +9,9 @@ import numpy as np
 
 TARGETS = ("bowl", "drawer", "tray", "serve_zone", "person_zone", "cup", "pour_spot")
 POUR_HEIGHT = 0.10                   # cup bottom above the table while pouring
+# containers that slide on the table: the operator lets go into them gently (opens part-way, rises, then opens
+# fully: `maptca.teleop.scripted.ScriptedOperator._let_go`), as straightening the fingers would shove them
+MOVABLE_CONTAINERS = ("drawer", "tray")
 
 
 @dataclass(frozen=True)

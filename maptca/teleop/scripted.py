@@ -24,7 +24,7 @@ from maptca.sim.objects import ObjectSpec, get_object
 from maptca.sim.plans import PAStep, reference_plan
 from maptca.sim.predicates import REST_SPEED
 from maptca.sim.robot import ARMS, HAND_CLOSED, HAND_OPEN, HOME_ARM, check_arm
-from maptca.sim.targets import POUR_HEIGHT
+from maptca.sim.targets import MOVABLE_CONTAINERS, POUR_HEIGHT
 from maptca.sim.task_space import CMD_PER_ARM
 from maptca.teleop.grasp import GraspPlan, plan_grasp, thumb_joints_for
 
@@ -41,7 +41,6 @@ PULL_HOOK_CLOSURE = 0.6     # how far the hooking fingers curl (fraction of the 
 PUSH_TOL = 0.015        # m: a held object slid into a zone is re-aimed until it is this close to the centre
 POUR_TIP_ABOVE = 0.06   # m: the spout tip is servoed this far above the cup's mouth
 # per-arm drop point in shared containers: (dx, dy toward the arm's own side) from the centre, m
-MOVABLE_CONTAINERS = ("drawer", "tray")
 # bodies grasped by a handle bar (site "{body}_handle"): bar half extents, and the depth of the surface below
 # the bar that the thumb must clear (None: the table)
 HANDLES = {"kettle": ((0.011, 0.045, 0.011), 0.055), "cup": ((0.007, 0.02, 0.016), None)}

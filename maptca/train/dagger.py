@@ -71,6 +71,9 @@ class DAggerConfig:
     # stage's seed) drives each free push of the best candidate (a `TCAEnsemble` routed by plan step) on the same
     # scenes, the checkpoint if it scores above the rest (`maptca.train.push_expert`)
     val_push_expert: bool = False
+    # whether the oracles label the releases into a tray or a drawer (`gentle_release_rows`; False: their frames
+    # come from the demos alone, `KeyposeOracle.fit`'s `leave`)
+    label_gentle_releases: bool = True
 
     def __post_init__(self):
         if self.rounds < 0:
@@ -149,7 +152,7 @@ class DAggerConfig:
         trains only the new one."""
         # (what the oracle labels is in the round keys through `KeyposeOracle.identity`)
         fields = {k: v for k, v in self.training_fields().items()
-                  if k not in ("rounds", "stall_factors", "oracles")}
+                  if k not in ("rounds", "stall_factors", "oracles", "label_gentle_releases")}
         return {**fields, "stall_factor": cap}
 
 

@@ -43,7 +43,7 @@ def run_dappo_stage(data: TaskData, bc_dir: Path, config: DAPPOConfig, out_dir: 
     if meta.get("horizon") != data.horizon:
         raise ValueError(f"the BC policy in {bc_dir} was trained for horizon {meta.get('horizon')}, this run uses "
                          f"{data.horizon}: rematerialize bc_checkpoint")
-    episodes, _ = load_demos(data, policy.config.push_hands, policy.config.hide_pushed)
+    episodes, _ = load_demos(data, **va_options(policy.config))
     S, W = policy.config.max_plan_steps, policy.config.window
     demos = to_samples(episodes, W, S)
     bc_bytes = (bc_dir / POLICY_FILE).read_bytes()

@@ -48,7 +48,7 @@ demos keep their share of the data (`DAggerConfig.demo_repeat`)."""
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -289,7 +289,8 @@ class KeyposeOracle:
 
     @classmethod
     def fit(cls, episodes: Sequence[DemoEpisode], steps: Sequence, bodies: Sequence[str],
-            kind: str = "plain", strokes: dict[int, "PushStroke"] | None = None) -> "KeyposeOracle":
+            kind: str = "plain", strokes: dict[int, "PushStroke"] | None = None,
+            leave: Collection[int] = ()) -> "KeyposeOracle":
         """From demo episodes whose actions are the relabelled goals (`maptca.train.demos.relabel_goals`): the
         label of a step's first frame is where the arm comes to rest, as an offset from the lifted object where
         the lift began, or from the move's, tilt's or release's target body (absolute when the target is not
@@ -303,6 +304,12 @@ class KeyposeOracle:
             kind: of `ORACLE_KINDS`: "grasps" labels the grasps too (see the module's docstring: it helps on some
                 tasks only); "place" labels a move's and a release's position in the plane by where its object
                 goes (`Placement`) instead of where the hand went.
+            leave: plan rows left unlabelled (their frames then come from the demos alone): the releases into a
+                tray or a drawer (`DAggerConfig.label_gentle_releases`). This oracle's release opens the hand
+                where the object is low enough; the demos' let-go there opens it part-way, rises and then opens
+                fully (`ScriptedOperator._let_go`), and the labels of the two contradict each other: on lh4 the
+                chains released the second fruit far more often without the oracle's (docs/experiments.md,
+                "Gentle releases left to the demos").
         """
         if kind not in ORACLE_KINDS:
             raise ValueError(f"KeyposeOracle.fit: kind must be one of {sorted(ORACLE_KINDS)}; got {kind!r}")
@@ -314,7 +321,7 @@ class KeyposeOracle:
         # where the objects came to rest: each demo's last frame that shows them (`hide_pushed` hides a tail)
         rest = [e.va[np.flatnonzero(np.isfinite(e.va).all(axis=1))[-1]] for e in episodes] if placing else []
         for i, s in enumerate(steps):
-            if s.pa not in labelled:
+            if s.pa not in labelled or i in leave:
                 continue
             k = ARMS.index(s.arm)
             if s.pa == "push":   # driven to where the reward's region is, fixed in the scene
