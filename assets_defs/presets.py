@@ -33,8 +33,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                                      "eval_episodes": 25, "eval_envs": 25, "dagger_rounds": 1,
                                      "dagger_stall_factors": [1.5, None],
                                      "dagger_oracles": ["plain", "grasps", "grasps+place"], "extra_seeds": [1, 2],
-                                     "dagger_val_top": 3, "dagger_val_push_expert": True,
-                                     "dagger_label_gentle_releases": False, "release_hands": True}},
+                                     "dagger_val_top": 3, "dagger_val_push_expert": True}},
         "dappo_checkpoint": {"config": {"iterations": 5, "num_envs": 8, "eval_episodes": 25, "eval_envs": 25,
                                         "val_episodes": 25}},
     }},
@@ -66,10 +65,8 @@ def _with_baselines(ops: dict[str, Any], evaluation: dict[str, Any], check_episo
         ops[name]["config"]["bc"]["eval_episodes"] = check_episodes
         # DAgger (not in the paper) is MAP-TCA's only: the baselines train as published; it would double the
         # added training time (their config can switch it on: --set tca_checkpoint.bc.dagger_rounds=1)
-        # and so is the releasing hand in the VA frame, measured on MAP-TCA's DAgger chains
         for field in ("dagger_rounds", "dagger_stall_factors", "dagger_oracles", "extra_seeds",
-                      "dagger_val_ensembles", "dagger_val_ensemble_combine", "dagger_val_push_expert",
-                      "dagger_label_gentle_releases", "release_hands"):
+                      "dagger_val_ensembles", "dagger_val_ensemble_combine", "dagger_val_push_expert"):
             ops[name]["config"]["bc"].pop(field, None)
         # so is DA-PPO's validation against BC (with no DAgger validation in the cache, it would cost them two
         # evaluations a task): their DA-PPO policy is kept, as published
