@@ -138,9 +138,9 @@ def test_the_va_frame_holds_a_hand_only_while_its_arm_is_on_a_push():
 def test_the_va_frame_holds_a_hands_closure_only_while_its_arm_releases():
     """With release rows, each arm's hand closure (0 at HAND_OPEN, 1 at HAND_CLOSED) while that arm's release is
     active, zeros otherwise, before the pushing hands (which a push expert's ensemble cuts off the end)."""
-    from maptca.policy.features import VAFeatures, hand_closure, push_rows, gentle_release_rows
+    from maptca.policy.features import VAFeatures, gentle_release_rows, push_rows
     from maptca.sim.plans import reference_plan
-    from maptca.sim.robot import ARMS, HAND_CLOSED, HAND_OPEN, hand_slice
+    from maptca.sim.robot import ARMS, HAND_CLOSED, HAND_OPEN, hand_closure, hand_slice
 
     assert hand_closure(HAND_OPEN) == pytest.approx(0.0) and hand_closure(HAND_CLOSED) == pytest.approx(1.0)
     assert hand_closure((HAND_OPEN + 2 * HAND_CLOSED) / 3) == pytest.approx(2 / 3)

@@ -27,7 +27,7 @@ from maptca.planner.schema import PlannerReply
 from maptca.sim.ik import ArmIK
 from maptca.sim.objects import CATALOGUE
 from maptca.sim.predicates import PA_NAMES
-from maptca.sim.robot import ARMS, HAND_CLOSED, HAND_OPEN, arm_slice, hand_slice
+from maptca.sim.robot import ARMS, arm_slice, hand_closure, hand_slice
 from maptca.sim.scene import compile_scene
 from maptca.sim.targets import MOVABLE_CONTAINERS
 
@@ -216,16 +216,6 @@ def pushing_hand(frame: np.ndarray, arm: int) -> np.ndarray:
     3 x len(ARMS) entries, zeros while the arm is not pushing."""
     start = frame.shape[-1] - 3 * len(ARMS) + 3 * arm
     return frame[..., start:start + 3]
-
-
-def hand_closure(hand_qpos: np.ndarray) -> float:
-    """How far a hand's 16 joints (`HAND_JOINTS` order) are along the synergy from `HAND_OPEN` (0) to `HAND_CLOSED`
-    (1): the projection of the posture on that line (a hand wrapped round an object stops short of 1)."""
-    return float(np.dot(np.asarray(hand_qpos, float) - HAND_OPEN, _SYNERGY) / _SYNERGY_NORM2)
-
-
-_SYNERGY = HAND_CLOSED - HAND_OPEN
-_SYNERGY_NORM2 = float(np.dot(_SYNERGY, _SYNERGY))
 
 
 def gentle_release_rows(steps: Sequence) -> list[list[int]]:

@@ -37,6 +37,14 @@ _THUMB_OPEN = [1.35, 0.2, 0.1, 0.1]
 _THUMB_CLOSED = [1.35, 0.5, 1.1, 1.0]
 HAND_OPEN = np.array(_FINGER_OPEN * 3 + _THUMB_OPEN)
 HAND_CLOSED = np.array(_FINGER_CLOSED * 3 + _THUMB_CLOSED)
+_SYNERGY = HAND_CLOSED - HAND_OPEN
+_SYNERGY_NORM2 = float(np.dot(_SYNERGY, _SYNERGY))
+
+
+def hand_closure(hand_qpos: np.ndarray) -> float:
+    """How far a hand's 16 joints (`HAND_JOINTS` order) are along the synergy from `HAND_OPEN` (0) to `HAND_CLOSED`
+    (1): the projection of the posture on that line (a hand wrapped round an object stops short of 1)."""
+    return float(np.dot(np.asarray(hand_qpos, float) - HAND_OPEN, _SYNERGY) / _SYNERGY_NORM2)
 
 
 def arm_slice(arm: str) -> slice:
