@@ -33,7 +33,10 @@ PRESETS: dict[str, dict[str, Any]] = {
                                      "eval_episodes": 25, "eval_envs": 25, "dagger_rounds": 1,
                                      "dagger_stall_factors": [1.5, None],
                                      "dagger_oracles": ["plain", "grasps", "grasps+place"], "extra_seeds": [1, 2],
-                                     "dagger_val_top": 3, "dagger_val_push_expert": True}},
+                                     "dagger_val_top": 3, "dagger_val_push_expert": True,
+                                     # the tray's releases: left to the demos, with the releasing hand in view
+                                     # (lh4; into lh2's drawer both hurt: README, "Gentle releases")
+                                     "dagger_demo_releases": ["tray"], "release_hands": ["tray"]}},
         "dappo_checkpoint": {"config": {"iterations": 5, "num_envs": 8, "eval_episodes": 25, "eval_envs": 25,
                                         "val_episodes": 25}},
     }},
@@ -66,8 +69,11 @@ def _with_baselines(ops: dict[str, Any], evaluation: dict[str, Any], check_episo
         # DAgger (not in the paper) is MAP-TCA's only: the baselines train as published; it would double the
         # added training time (their config can switch it on: --set tca_checkpoint.bc.dagger_rounds=1)
         for field in ("dagger_rounds", "dagger_stall_factors", "dagger_oracles", "extra_seeds",
-                      "dagger_val_ensembles", "dagger_val_ensemble_combine", "dagger_val_push_expert"):
+                      "dagger_val_ensembles", "dagger_val_ensemble_combine", "dagger_val_push_expert",
+                      "dagger_demo_releases"):
             ops[name]["config"]["bc"].pop(field, None)
+        # nor is the releasing hand in the VA frame: they see what the paper's policy sees
+        ops[name]["config"]["bc"].pop("release_hands", None)
         # so is DA-PPO's validation against BC (with no DAgger validation in the cache, it would cost them two
         # evaluations a task): their DA-PPO policy is kept, as published
         ops[name]["config"]["dappo"].pop("val_episodes", None)

@@ -80,9 +80,10 @@ class BCCheckpointConfig(_TrainingConfig):
     push_hands: bool = Field(default=False, description="the VA frame holds the hand of each arm that pushes while "
                              "it pushes (a push is a path the objects do not show; elsewhere the hand teaches "
                              "\"target = here\")")
-    release_hands: bool = Field(default=False, description="the VA frame holds the closure of each arm's hand while "
-                                "it releases into a tray or a drawer (the demos open the hand part-way there, rise "
-                                "and then open fully: phases the objects do not show)")
+    release_hands: list[str] = Field(
+        default=[], description="the containers on whose releases the VA frame holds the releasing arm's hand "
+        "closure (the demos open the hand part-way there, rise and then open fully: phases the objects do not "
+        "show). It helped lh4's tray; on lh2's drawer it collapsed a chain")
     hide_pushed: bool = Field(default=False, description="the VA frame hides the poses of what a free push moves "
                               "(the drawer and the items in it, the tray and its fruit) while it pushes, and the "
                               "demos' push frames are labelled with one demo's path: the push follows a path in "
@@ -120,10 +121,11 @@ class BCCheckpointConfig(_TrainingConfig):
     dagger_val_ensemble_combine: Literal["mean", "medoid"] = Field(
         default="mean", description="how an ensemble combines its members' commands: their mean, or per arm the "
         "command of the member nearest the others (\"medoid\")")
-    dagger_label_gentle_releases: bool = Field(default=True, description="the DAgger oracles label the releases "
-                                               "into a tray or a drawer (the demos let go there gently: open "
-                                               "part-way, rise, open fully; the oracle opens in place); false: "
-                                               "their frames come from the demos alone")
+    dagger_demo_releases: list[str] = Field(
+        default=[], description="the containers whose releases the DAgger oracles leave to the demos (the demos "
+        "let go there gently: open part-way, rise, open fully; the oracle opens in place): their frames come from "
+        "the demos alone. Into lh4's tray the oracle's release blocked the policy's; into lh2's drawer it is what "
+        "the releases need")
     dagger_val_push_expert: bool = Field(default=False, description="on a plan with a free push (a drawer, a "
                                          "tray), a BC policy that sees its pushing hand (push_hands) drives each "
                                          "free push of the best re-validated candidate; scored on the same scenes, "
@@ -132,6 +134,13 @@ class BCCheckpointConfig(_TrainingConfig):
                                    "keeps is trained again from scratch (its held-out split, weights, batches and "
                                    "DAgger scenes' corrections); the validation then keeps the best of all "
                                    "(needs dagger_val_episodes > 0)")
+
+    @field_validator("release_hands", "dagger_demo_releases")
+    @classmethod
+    def _check_containers(cls, v: list[str], info) -> list[str]:
+        from maptca.policy.features import release_containers
+
+        return list(release_containers(f"bc_checkpoint.{info.field_name}", v))
 
 
 class DAPPOCheckpointConfig(_TrainingConfig):
@@ -201,7 +210,7 @@ def dagger_settings(config: BCCheckpointConfig):
                         val_ensemble_sizes=config.dagger_val_ensembles,
                         val_ensemble_combine=config.dagger_val_ensemble_combine,
                         val_push_expert=config.dagger_val_push_expert,
-                        label_gentle_releases=config.dagger_label_gentle_releases)
+                        demo_releases=config.dagger_demo_releases)
 
 
 def dagger_trainings(config: BCCheckpointConfig) -> int:

@@ -50,7 +50,7 @@ def test_dagger_is_map_tcas_at_the_default_preset_and_the_baselines_train_as_pub
     from assets_defs.baselines import BaselineCheckpointConfig
     from assets_defs.training import BCCheckpointConfig
 
-    from assets_defs.training import dagger_settings, dagger_trainings
+    from assets_defs.training import bc_settings, dagger_settings, dagger_trainings
 
     ops = run_config("default")["ops"]
     bc = BCCheckpointConfig(**ops["bc_checkpoint"]["config"])
@@ -61,11 +61,16 @@ def test_dagger_is_map_tcas_at_the_default_preset_and_the_baselines_train_as_pub
                                                        for cap in (1.5, None)]
     # and the kept candidate's chain again at seeds 1 and 2: BC and its round at each; then the push expert's BC
     assert bc.extra_seeds == [1, 2] and dagger.val_push_expert and dagger_trainings(bc) == 7 + 2 * 2 + 1
+    # the tray's releases (lh4's) are left to the demos, with the releasing hand in the VA frame; the drawer's not
+    assert dagger.demo_releases == ("tray",) and bc_settings(bc)[1]["release_hands"] == ["tray"]
+    with pytest.raises(ValueError, match=r"bc_checkpoint.release_hands must name containers .*; got \['bowl'\]"):
+        BCCheckpointConfig(release_hands=["bowl"])
     for name in ("tca_checkpoint", "damat_checkpoint"):
         baseline = BaselineCheckpointConfig(**ops[name]["config"]).bc
         assert baseline.dagger_rounds == 0 and baseline.extra_seeds == [] and dagger_trainings(baseline) == 1, name
         assert not dagger_settings(baseline).val_push_expert, name
         assert dagger_settings(baseline).chains == [(1.5, "plain")], name
+        assert dagger_settings(baseline).demo_releases == () and bc_settings(baseline)[1]["release_hands"] == [], name
     assert BCCheckpointConfig(**run_config("smoke")["ops"]["bc_checkpoint"]["config"]).dagger_rounds == 0
 
 

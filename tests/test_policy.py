@@ -138,8 +138,8 @@ def test_config_without_context_needs_no_demo_tokens_and_round_trips():
 
 
 def test_the_later_va_options_round_trip_and_are_left_out_of_the_dict_at_their_defaults():
-    """Older checkpoints and run keys have no push_hands, hide_pushed or release_hands: at False the dict is theirs,
-    and it loads as False."""
+    """Older checkpoints and run keys have no push_hands, hide_pushed or release_hands: at their defaults the dict
+    is theirs, and it loads as them."""
     c = TCAConfig(**SIZES)
     assert "push_hands" not in c.to_dict() and TCAConfig(**c.to_dict()) == c and not c.push_hands
     on = TCAConfig(**SIZES, push_hands=True)
@@ -147,9 +147,14 @@ def test_the_later_va_options_round_trip_and_are_left_out_of_the_dict_at_their_d
     assert "hide_pushed" not in c.to_dict() and not c.hide_pushed
     hiding = TCAConfig(**SIZES, hide_pushed=True)
     assert hiding.to_dict()["hide_pushed"] is True and TCAConfig(**hiding.to_dict()) == hiding
-    assert "release_hands" not in c.to_dict() and not c.release_hands
-    releasing = TCAConfig(**SIZES, release_hands=True)
-    assert releasing.to_dict()["release_hands"] is True and TCAConfig(**releasing.to_dict()) == releasing
+    assert "release_hands" not in c.to_dict() and c.release_hands == ()
+    releasing = TCAConfig(**SIZES, release_hands=["tray"])
+    assert releasing.to_dict()["release_hands"] == ["tray"] and TCAConfig(**releasing.to_dict()) == releasing
+    # a checkpoint from when it was a switch: True was every container that slides, False none
+    assert TCAConfig(**SIZES, release_hands=True).release_hands == ("drawer", "tray")
+    assert TCAConfig(**{**c.to_dict(), "release_hands": False}) == c
+    with pytest.raises(ValueError, match=r"TCAConfig.release_hands must name containers .*; got \['bowl'\]"):
+        TCAConfig(**SIZES, release_hands=["bowl"])
     with pytest.raises(ValueError,
                        match=r"push_hands and hide_pushed \(bc_checkpoint's config, TCAConfig\) cannot both be set"):
         TCAConfig(**SIZES, push_hands=True, hide_pushed=True)

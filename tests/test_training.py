@@ -148,6 +148,7 @@ def test_the_va_frame_holds_a_hands_closure_only_while_its_arm_releases():
     rows = gentle_release_rows(plan)
     assert [[plan[i].key for i in r] for r in rows] == [["left/release/obj_a"], ["right/release/obj_b"]]
     assert gentle_release_rows(reference_plan("lh1")) == [[], []]   # into a bowl: let go where the hand is
+    assert gentle_release_rows(plan, ("drawer",)) == [[], []] and gentle_release_rows(plan, ("tray",)) == rows
     va = VAFeatures("lh4", 3, 100, release_rows=rows, push_rows=push_rows(plan))
     plain, pushing = VAFeatures("lh4", 3, 100), VAFeatures("lh4", 3, 100, push_rows=push_rows(plan))
     assert va.dim == plain.dim + 8 == pushing.dim + 2 and va.physical_mask()[plain.dim:plain.dim + 2].all()
@@ -182,8 +183,11 @@ def test_the_policy_env_and_the_demos_show_the_releasing_hand_alike(task_data):
 
     d = task_data("lh2", SIZES, scripted=True).data
     spec = d.env_spec(16)
-    plain, env = PolicyEnv(spec), PolicyEnv(dataclasses.replace(spec, release_hands=True))
-    episodes = load_lh_demo(d.lh_demo_root, d.task, d.horizon, d.pa_steps, release_hands=True)
+    plain, env = PolicyEnv(spec), PolicyEnv(dataclasses.replace(spec, release_hands=("drawer",)))
+    episodes = load_lh_demo(d.lh_demo_root, d.task, d.horizon, d.pa_steps, release_hands=("drawer",))
+    # the tray's releases alone: lh2 has none, so its frames are the plain ones
+    assert load_lh_demo(d.lh_demo_root, d.task, d.horizon, d.pa_steps, release_hands=("tray",))[0].va.shape \
+        == load_lh_demo(d.lh_demo_root, d.task, d.horizon, d.pa_steps)[0].va.shape
     try:
         obs, _ = env.reset(seed=1)
         F = plain.observation_space["va"].shape[0]
@@ -788,22 +792,29 @@ def test_an_oracle_for_a_policy_that_sees_its_releasing_hand_leaves_the_releases
         assert label is None or np.isnan(label[10 * k:10 * k + 10]).all()
 
 
-def test_the_stages_oracles_leave_only_the_releases_into_a_tray_or_a_drawer_to_the_demos(lh1, task_data):
-    """label_gentle_releases=False: lh2's oracles (both fruits let go into the drawer) label no release, lh1's (into
-    a bowl) the same steps as with it; at True both label every release. The chains' run keys tell the two apart
-    by the oracle's identity (what it labels), so the field itself stays out of them."""
+def test_the_stages_oracles_leave_only_the_releases_into_the_named_containers_to_the_demos(lh1, task_data):
+    """demo_releases: lh2's oracles (both fruits let go into the drawer) label no release with the drawer named,
+    every release with the tray alone or nothing named; lh1's (into a bowl) every release whatever is named. The
+    chains' run keys tell them apart by the oracle's identity (what it labels), so the field itself stays out of
+    them; a container that does not slide is refused by name."""
     from maptca.train.bc_stage import fit_oracles
     from maptca.train.dagger import DAggerConfig
 
     lh2 = task_data("lh2", SIZES, scripted=True)
-    for t, gentle in ((lh2, True), (lh1, False)):
+    for t, into in ((lh2, "drawer"), (lh1, None)):
         releases = {i for i, s in enumerate(t.data.pa_steps) if s.pa == "release"}
-        for label in (True, False):
-            dagger = DAggerConfig(rounds=1, oracles=("plain", "grasps"), label_gentle_releases=label)
+        for named in ((), ("tray",), ("drawer",), ("drawer", "tray")):
+            dagger = DAggerConfig(rounds=1, oracles=("plain", "grasps"), demo_releases=named)
             for oracle in fit_oracles(t.data, t.episodes, {}, dagger):
                 left = releases - set(oracle.labels)
-                assert left == (releases if gentle and not label else set()), (t.data.partition, label)
-    assert DAggerConfig(label_gentle_releases=False).chain_fields(1.5) == DAggerConfig().chain_fields(1.5)
+                assert left == (releases if into in named else set()), (t.data.partition, named)
+    assert DAggerConfig(demo_releases=["tray"]).chain_fields(1.5) == DAggerConfig().chain_fields(1.5)
+    assert DAggerConfig(demo_releases=["tray", "drawer"]).demo_releases == ("drawer", "tray")
+    with pytest.raises(ValueError, match=r"DAggerConfig.demo_releases must name containers from \['drawer', 'tray'\]"
+                                         r", each once; got \['bowl'\]"):
+        DAggerConfig(demo_releases=["bowl"])
+    with pytest.raises(ValueError, match=r"DAggerConfig.demo_releases must be a list of containers .*; got 'tray'"):
+        DAggerConfig(demo_releases="tray")
 
 
 def test_keypose_oracle_leaves_an_arm_stalled_on_its_step_unlabelled(lh1):
@@ -1375,19 +1386,21 @@ def test_bc_stage_without_dagger_validates_bc_at_each_extra_seed(lh1, tmp_path):
 
 def test_bc_stage_shows_the_releasing_hands_on_a_plan_with_gentle_releases(task_data, tmp_path):
     """release_hands on lh2 (both fruits let go into the drawer): the policy's VA has each hand's closure (two
-    entries more than the plain demos'), its params say so, and its check ran in an env that frames it alike."""
+    entries more than the plain demos'), its params say so (the drawer: the tray named too is not in the plan),
+    and its check ran in an env that frames it alike."""
     from maptca.tracking import Tracker
     from maptca.train.checkpoint import load_policy
     from maptca.train.bc_stage import run_bc_stage
     from maptca.train.stages import POLICY_FILE, CheckpointEval
 
     lh2 = task_data("lh2", SIZES, scripted=True)
-    summary = run_bc_stage(lh2.data, {**SIZES, "release_hands": True},
+    summary = run_bc_stage(lh2.data, {**SIZES, "release_hands": ["drawer", "tray"]},
                            BCConfig(epochs=1, batch_size=128, threads=1), 0.5, tmp_path / "out", tmp_path / "work",
                            Tracker(tmp_path / "mlflow", "maptca/lh2"), {}, CheckpointEval(1, 10_000, num_envs=1),
                            lh2.embedder)
     policy, _ = load_policy(tmp_path / "out" / POLICY_FILE)
-    assert policy.config.release_hands and summary["params"]["tca.release_hands"] is True
+    # (only the drawer: lh2 releases into nothing else)
+    assert policy.config.release_hands == ("drawer",) and summary["params"]["tca.release_hands"] == ["drawer"]
     assert policy.config.va_dim == lh2.episodes[0].va.shape[1] + 2
     assert summary["eval"]["episodes"] == 1
 
@@ -1400,7 +1413,8 @@ def test_bc_stage_shows_no_hand_and_hides_nothing_on_a_plan_without_a_free_push(
     from maptca.train.bc_stage import run_bc_stage
     from maptca.train.stages import POLICY_FILE, CheckpointEval
 
-    summary = run_bc_stage(lh1.data, {**SIZES, "push_hands": True, "hide_pushed": True, "release_hands": True},
+    summary = run_bc_stage(lh1.data, {**SIZES, "push_hands": True, "hide_pushed": True,
+                                      "release_hands": ["drawer", "tray"]},
                            BCConfig(epochs=1, batch_size=128, threads=1), 0.5, tmp_path / "out", tmp_path / "work",
                            Tracker(tmp_path / "mlflow", "maptca/lh1"), {}, CheckpointEval(1, 10_000, num_envs=1),
                            lh1.embedder)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+from maptca.policy.features import release_containers
+
 
 @dataclass
 class TCAConfig:
@@ -27,8 +29,9 @@ class TCAConfig:
         push_hands: the VA frame holds the hand of each arm that pushes while it pushes
             (`maptca.policy.features.VAFeatures`); its env and its demos are featurised to match.
         hide_pushed: the VA frame hides the poses of what a free push moves while it pushes (`pushed_bodies`).
-        release_hands: the VA frame holds the closure of each arm's hand while it releases into a tray or a drawer
-            (`VAFeatures`, `gentle_release_rows`).
+        release_hands: the containers (`MOVABLE_CONTAINERS`: "tray", "drawer") on whose releases the VA frame
+            holds the releasing arm's hand closure (`VAFeatures`, `gentle_release_rows`); () none. True, as older
+            checkpoints hold it, is both.
     """
 
     va_dim: int
@@ -49,7 +52,7 @@ class TCAConfig:
     use_context: bool = True
     push_hands: bool = False
     hide_pushed: bool = False
-    release_hands: bool = False
+    release_hands: tuple[str, ...] = ()
 
     def __post_init__(self):
         positive = ("va_dim", "action_dim", "plan_token_dim", "progress_dim", "max_plan_steps", "demo_tokens",
@@ -70,9 +73,10 @@ class TCAConfig:
             raise ValueError(f"TCAConfig.demo_token_dim must be >= 1 when use_context is set; got "
                              f"{self.demo_token_dim!r}")
         check_push_options(self.push_hands, self.hide_pushed)
+        self.release_hands = release_containers("TCAConfig.release_hands", self.release_hands)
 
     def to_dict(self) -> dict:
-        out = asdict(self)
+        out = {**asdict(self), "release_hands": list(self.release_hands)}
         # added later: left out at their defaults, so that older run keys and files still hold
         for name in ("push_hands", "hide_pushed", "release_hands"):
             if not out[name]:

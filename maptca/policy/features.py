@@ -218,11 +218,26 @@ def pushing_hand(frame: np.ndarray, arm: int) -> np.ndarray:
     return frame[..., start:start + 3]
 
 
-def gentle_release_rows(steps: Sequence) -> list[list[int]]:
+def release_containers(field: str, value) -> tuple[str, ...]:
+    """`value` (a list of container names, or a switch as the options were before they named containers: True
+    for all of them, False or None for none) as a tuple of distinct `MOVABLE_CONTAINERS`, in that order; a
+    ValueError naming `field` and the bad value otherwise."""
+    if value is True or value is False or value is None:
+        return MOVABLE_CONTAINERS if value else ()
+    if isinstance(value, str) or not isinstance(value, (list, tuple)):
+        raise ValueError(f"{field} must be a list of containers from {list(MOVABLE_CONTAINERS)}; got {value!r}")
+    if any(v not in MOVABLE_CONTAINERS for v in value) or len(set(value)) < len(value):
+        raise ValueError(f"{field} must name containers from {list(MOVABLE_CONTAINERS)}, each once; got "
+                         f"{list(value)!r}")
+    return tuple(c for c in MOVABLE_CONTAINERS if c in value)
+
+
+def gentle_release_rows(steps: Sequence, containers: Sequence[str] = MOVABLE_CONTAINERS) -> list[list[int]]:
     """Per arm (`ARMS` order), the plan rows of its releases into a container that slides (`MOVABLE_CONTAINERS`:
-    a tray, a drawer), which the demos let go of in phases (`steps`: the env's `PAStep`s). A release into a bowl
-    opens the hand where it is: nothing for the closure to tell apart."""
-    return [[i for i, s in enumerate(steps) if s.arm == arm and s.pa == "release" and s.target in MOVABLE_CONTAINERS]
+    a tray, a drawer; only those of `containers`), which the demos let go of in phases (`steps`: the env's
+    `PAStep`s). A release into a bowl opens the hand where it is: nothing for the closure to tell apart."""
+    inside = set(containers) & set(MOVABLE_CONTAINERS)
+    return [[i for i, s in enumerate(steps) if s.arm == arm and s.pa == "release" and s.target in inside]
             for arm in ARMS]
 
 

@@ -21,7 +21,7 @@ from maptca.planner.reward import RewardLLM, to_pa_steps
 from maptca.policy.action import ACTION_DIM, command_from_action
 from maptca.planner.schema import PlannerReply
 from maptca.policy.features import (PhaseClock, VAFeatures, pad_progress, push_rows, pushed_bodies,
-                                    gentle_release_rows, unoriented_bodies)
+                                    gentle_release_rows, release_containers, unoriented_bodies)
 from maptca.sim.env import BimanualEnv, EnvConfig
 from maptca.sim.robot import ARMS
 from maptca.sim.tasks import TASKS
@@ -40,8 +40,8 @@ class PolicyEnvSpec:
         robot_state: the VA frame includes the robot's joints and hand poses (`VAFeatures`).
         push_hands: the VA frame includes each arm's hand position while it is on a push (`VAFeatures`).
         hide_pushed: the VA frame hides what a free push moves while it pushes (`pushed_bodies`).
-        release_hands: the VA frame includes each arm's hand closure while it releases into a tray or a drawer
-            (`VAFeatures`).
+        release_hands: the containers on whose releases the VA frame includes the releasing arm's hand closure
+            (`TCAConfig.release_hands`, `VAFeatures`).
         trained_objects: the objects of the scene the policy was trained on, which decide whose orientation its
             VA frame leaves out (`unoriented_bodies`); () = `objects`. A seen task's policy evaluated on unseen
             objects reads the frame it was trained on: lh1's policy, trained on spheres, sees no orientation
@@ -57,11 +57,13 @@ class PolicyEnvSpec:
     push_hands: bool = False
     hide_pushed: bool = False
     trained_objects: tuple[str, ...] = ()
-    release_hands: bool = False
+    release_hands: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.horizon < 1:
             raise ValueError(f"PolicyEnvSpec.horizon must be >= 1; got {self.horizon}")
+        object.__setattr__(self, "release_hands", release_containers("PolicyEnvSpec.release_hands",
+                                                                     self.release_hands))
 
     def resolved(self) -> "PolicyEnvSpec":
         """The same env with its defaults spelled out (objects: the task's own; trained_objects: objects), so
@@ -104,7 +106,7 @@ class PolicyEnv(gym.Env):
                              unoriented_bodies(bodies, spec.resolved().trained_objects),
                              push_rows(self.env.plan) if spec.push_hands else None,
                              pushed_bodies(self.env.plan, bodies) if spec.hide_pushed else None,
-                             gentle_release_rows(self.env.plan) if spec.release_hands else None)
+                             gentle_release_rows(self.env.plan, spec.release_hands) if spec.release_hands else None)
         self.clock = PhaseClock([s.arm for s in self.env.plan])
         self.observation_space = gym.spaces.Dict({
             "va": gym.spaces.Box(-np.inf, np.inf, (self.va.dim,), np.float32),

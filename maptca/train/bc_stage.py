@@ -13,7 +13,7 @@ from pathlib import Path
 from maptca.host import host_tags
 from maptca.io_utils import atomic_dir
 from maptca.policy.config import check_push_options
-from maptca.policy.features import gentle_release_rows, push_rows
+from maptca.policy.features import gentle_release_rows, push_rows, release_containers
 from maptca.policy.runtime import PolicyEnvSpec, va_options
 from maptca.tracking import Tracker
 from maptca.train.bc import BCConfig, BCResult, run_key, train_bc
@@ -99,10 +99,9 @@ def _train_push_expert(data: TaskData, step_embeddings, sizes: dict, config: BCC
 
 
 def fit_oracles(data: TaskData, train_eps: list, strokes: dict, dagger: DAggerConfig) -> list[KeyposeOracle]:
-    """The keypose oracles of `dagger.oracles`, fitted on the training demos (none without DAgger rounds); without
-    `dagger.label_gentle_releases`, they leave the releases into a tray or a drawer to the demos
-    (`KeyposeOracle.fit`'s `leave`)."""
-    leave = set() if dagger.label_gentle_releases else {i for rows in gentle_release_rows(data.pa_steps) for i in rows}
+    """The keypose oracles of `dagger.oracles`, fitted on the training demos (none without DAgger rounds); they
+    leave the releases into the containers of `dagger.demo_releases` to the demos (`KeyposeOracle.fit`'s `leave`)."""
+    leave = {i for rows in gentle_release_rows(data.pa_steps, dagger.demo_releases) for i in rows}
     return ([KeyposeOracle.fit(train_eps, data.pa_steps, data.bodies, kind, strokes=strokes, leave=leave)
              for kind in dagger.oracles] if dagger.rounds else [])
 
@@ -136,13 +135,14 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     if config.seed in extra_seeds or len(set(extra_seeds)) < len(extra_seeds):
         raise ValueError(f"extra_seeds must be distinct and differ from the stage's seed {config.seed}; "
                          f"got {list(extra_seeds)!r}")
-    # only a plan with a free push has pushing hands to show or bodies to hide (`push_rows`), only one with a
-    # release into a tray or a drawer releasing hands (`gentle_release_rows`): the others' policies, and their
-    # run keys, stay
+    # only a plan with a free push has pushing hands to show or bodies to hide (`push_rows`), only the containers
+    # a plan releases into have releasing hands (`gentle_release_rows`): the others' policies, and their run keys,
+    # stay
     free = any(push_rows(data.pa_steps))
     push_hands, hide_pushed = (free and bool(sizes.get(k)) for k in ("push_hands", "hide_pushed"))
     check_push_options(push_hands, hide_pushed)
-    release_hands = any(gentle_release_rows(data.pa_steps)) and bool(sizes.get("release_hands"))
+    release_hands = tuple(c for c in release_containers("release_hands", sizes.get("release_hands"))
+                          if any(gentle_release_rows(data.pa_steps, (c,))))
     sizes = {**sizes, "push_hands": push_hands, "hide_pushed": hide_pushed, "release_hands": release_hands}
     episodes, strokes = load_demos(data, push_hands, hide_pushed, release_hands)
     step_embeddings = embed_plan(data.reply, data.objects, embedder)

@@ -28,7 +28,7 @@ from tqdm import tqdm
 from maptca.eval.rollout import env_actions
 from maptca.policy.action import PER_ARM
 from maptca.policy.ensemble import BLEND_RULES
-from maptca.policy.features import WindowBuffer, active_row
+from maptca.policy.features import WindowBuffer, active_row, release_containers
 from maptca.policy.runtime import PolicyEnvSpec
 from maptca.policy.tca import TCAPolicy
 from maptca.sim.robot import ARMS
@@ -71,9 +71,10 @@ class DAggerConfig:
     # stage's seed) drives each free push of the best candidate (a `TCAEnsemble` routed by plan step) on the same
     # scenes, the checkpoint if it scores above the rest (`maptca.train.push_expert`)
     val_push_expert: bool = False
-    # whether the oracles label the releases into a tray or a drawer (`gentle_release_rows`; False: their frames
-    # come from the demos alone, `KeyposeOracle.fit`'s `leave`)
-    label_gentle_releases: bool = True
+    # the containers (`MOVABLE_CONTAINERS`) whose releases the oracles leave to the demos: they label none of their
+    # frames, which come from the demos alone (`gentle_release_rows`, `KeyposeOracle.fit`'s `leave`). Into lh4's
+    # tray the oracle's release blocked the policy's, into lh2's drawer it is what the releases need (README)
+    demo_releases: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.rounds < 0:
@@ -114,6 +115,7 @@ class DAggerConfig:
                 raise ValueError(f"DAggerConfig.stall_factors: a cap must be > 0 or None (no cap); got {cap!r}")
         if len(set(self.stall_factors)) < len(self.stall_factors):
             raise ValueError(f"DAggerConfig.stall_factors has a cap twice: {self.stall_factors!r}")
+        self.demo_releases = release_containers("DAggerConfig.demo_releases", self.demo_releases)
         self.oracles = tuple(self.oracles)
         if not self.oracles or any(o not in ORACLE_KINDS for o in self.oracles) \
                 or len(set(self.oracles)) < len(self.oracles):
@@ -152,7 +154,7 @@ class DAggerConfig:
         trains only the new one."""
         # (what the oracle labels is in the round keys through `KeyposeOracle.identity`)
         fields = {k: v for k, v in self.training_fields().items()
-                  if k not in ("rounds", "stall_factors", "oracles", "label_gentle_releases")}
+                  if k not in ("rounds", "stall_factors", "oracles", "demo_releases")}
         return {**fields, "stall_factor": cap}
 
 

@@ -162,12 +162,13 @@ def body_names(dataset) -> list[str]:
 
 def load_lh_demo(root: str | Path, task: str, horizon: int, steps: Sequence, robot_state: bool = False,
                  goal_pas: Sequence[str] = GOAL_PAS, pause_pas: Sequence[str] = PAUSE_PAS,
-                 push_hands: bool = False, hide_pushed: bool = False, release_hands: bool = False
+                 push_hands: bool = False, hide_pushed: bool = False, release_hands: Sequence[str] = ()
                  ) -> list[DemoEpisode]:
     """Every episode of the LH_demo dataset at `root`, featurised for the policy (VA time scale `horizon`;
     `steps`: the plan's steps as the env's `PAStep`s, `to_pa_steps`; actions relabelled by `relabel_goals` with
     `goal_pas` and `pause_pas`; `push_hands`: the VA frames hold the hands while pushing, `hide_pushed`: they hide
-    what a free push moves, `release_hands`: they hold the hands' closures while releasing, `VAFeatures`)."""
+    what a free push moves, `release_hands`: they hold the hands' closures while releasing into these containers,
+    `VAFeatures`)."""
     dataset = load_lerobot(root)
     data = read_columns(dataset, "episode_index", OBS_STATE, OBS_ENV_STATE, PLAN_PROGRESS, REWARD_NOW,
                         ACTION_TASK_SPACE, TARGET_POSE)
@@ -180,7 +181,7 @@ def load_lh_demo(root: str | Path, task: str, horizon: int, steps: Sequence, rob
     objects = TASKS[task].scene_objects(json.loads((Path(root) / LH_META).read_text()).get("objects") or ())
     va = VAFeatures(task, len(bodies), horizon, robot_state, unoriented_bodies(bodies, objects),
                     push_rows(steps) if push_hands else None, pushed_bodies(steps, bodies) if hide_pushed else None,
-                    gentle_release_rows(steps) if release_hands else None)
+                    gentle_release_rows(steps, release_hands) if release_hands else None)
     step_arms = [s.arm for s in steps]
     out = []
     for e in np.unique(ep):

@@ -305,7 +305,7 @@ class KeyposeOracle:
                 tasks only); "place" labels a move's and a release's position in the plane by where its object
                 goes (`Placement`) instead of where the hand went.
             leave: plan rows left unlabelled (their frames then come from the demos alone): the releases into a
-                tray or a drawer (`DAggerConfig.label_gentle_releases`). This oracle's release opens the hand
+                tray or a drawer (`DAggerConfig.demo_releases`). This oracle's release opens the hand
                 where the object is low enough; the demos' let-go there opens it part-way, rises and then opens
                 fully (`ScriptedOperator._let_go`), and the labels of the two contradict each other: on lh4 the
                 chains released the second fruit far more often without the oracle's (docs/experiments.md,

@@ -8,6 +8,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,18 +57,18 @@ class TaskData:
         return body_names(self.lh_demo_root)
 
     def env_spec(self, max_plan_steps: int, push_hands: bool = False, hide_pushed: bool = False,
-                 release_hands: bool = False) -> PolicyEnvSpec:
+                 release_hands: Sequence[str] = ()) -> PolicyEnvSpec:
         return PolicyEnvSpec(self.task, self.objects, self.reply.model_dump_json(), self.horizon, max_plan_steps,
                              push_hands=push_hands, hide_pushed=hide_pushed, release_hands=release_hands)
 
 
-def load_demos(data: TaskData, push_hands: bool, hide_pushed: bool = False, release_hands: bool = False
+def load_demos(data: TaskData, push_hands: bool, hide_pushed: bool = False, release_hands: Sequence[str] = ()
                ) -> tuple[list, dict]:
     """The partition's LH_demo episodes (`hide_pushed`: their VA frames hide what a free push moves, and its frames
-    are labelled with one demo's path, `align_pushes`; `release_hands`: they hold the releasing hands' closures) and,
-    with `push_hands`, each free push's `PushStroke` (by plan step), fitted on the demos, whose push frames are then
-    relabelled with it (`relabel_pushes`). Both stages read the demos through this, so DA-PPO's demonstration loss
-    sees the labels BC learnt."""
+    are labelled with one demo's path, `align_pushes`; `release_hands`: they hold the hands' closures while
+    releasing into these containers) and, with `push_hands`, each free push's `PushStroke` (by plan step), fitted
+    on the demos, whose push frames are then relabelled with it (`relabel_pushes`). Both stages read the demos
+    through this, so DA-PPO's demonstration loss sees the labels BC learnt."""
     episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, data.pa_steps, push_hands=push_hands,
                             hide_pushed=hide_pushed, release_hands=release_hands)
     if hide_pushed:   # the push is then timed by the clock alone: one path to follow (`align_pushes`)
