@@ -185,9 +185,6 @@ def test_the_policy_env_and_the_demos_show_the_releasing_hand_alike(task_data):
     spec = d.env_spec(16)
     plain, env = PolicyEnv(spec), PolicyEnv(dataclasses.replace(spec, release_hands=("drawer",)))
     episodes = load_lh_demo(d.lh_demo_root, d.task, d.horizon, d.pa_steps, release_hands=("drawer",))
-    # the tray's releases alone: lh2 has none, so its frames are the plain ones
-    assert load_lh_demo(d.lh_demo_root, d.task, d.horizon, d.pa_steps, release_hands=("tray",))[0].va.shape \
-        == load_lh_demo(d.lh_demo_root, d.task, d.horizon, d.pa_steps)[0].va.shape
     try:
         obs, _ = env.reset(seed=1)
         F = plain.observation_space["va"].shape[0]
@@ -202,6 +199,10 @@ def test_the_policy_env_and_the_demos_show_the_releasing_hand_alike(task_data):
             closure = e.va[:, F + k]
             assert on.any() and np.all(closure[~on] == 0.0)
             assert closure[on][0] > 0.6 and closure[on].min() < closure[on][0] - 0.05
+    # the tray's releases alone: lh2 has none, so both entries stay zero (`run_bc_stage` names only the
+    # containers a plan releases into)
+    for e in load_lh_demo(d.lh_demo_root, d.task, d.horizon, d.pa_steps, release_hands=("tray",)):
+        assert e.va.shape[1] == F + 2 and np.all(e.va[:, F:] == 0.0)
 
 
 def test_the_policy_env_shows_the_pushing_hand_once_its_push_is_the_arms_step():
