@@ -141,8 +141,9 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     free = any(push_rows(data.pa_steps))
     push_hands, hide_pushed = (free and bool(sizes.get(k)) for k in ("push_hands", "hide_pushed"))
     check_push_options(push_hands, hide_pushed)
+    released_into = {s.target for s in data.pa_steps if s.pa == "release"}
     release_hands = tuple(c for c in release_containers("release_hands", sizes.get("release_hands"))
-                          if any(gentle_release_rows(data.pa_steps, (c,))))
+                          if c in released_into)
     sizes = {**sizes, "push_hands": push_hands, "hide_pushed": hide_pushed, "release_hands": release_hands}
     episodes, strokes = load_demos(data, push_hands, hide_pushed, release_hands)
     step_embeddings = embed_plan(data.reply, data.objects, embedder)
