@@ -272,7 +272,8 @@ def training_metadata(summary: dict, out: Path) -> dict:
 
 def _dagger_metadata(summary: dict) -> dict:
     """Per candidate of the DAgger validation (BC, each chain's rounds): its score and corrections; the best
-    ones' scores on the further validation scenes too, their ensembles' and the push expert's; the kept one."""
+    ones' scores on the further validation scenes too, their ensembles' and the push expert's; the candidate the
+    extra seeds trained again; the kept one."""
     names = summary["dagger_candidates"]
     return {"dagger_val_pa_success": MetadataValue.json(dict(zip(names, (round(v, 3) for v in
                                                                       summary["dagger_val_pa_success"])))),
@@ -283,6 +284,8 @@ def _dagger_metadata(summary: dict) -> dict:
                if (ens := summary.get("dagger_ensembles")) else {}),
             **({"dagger_push_expert": MetadataValue.json({push["name"]: round(push["val_pa_success"], 3)})}
                if (push := summary.get("dagger_push_expert")) else {}),
+            **({"dagger_reseeded": MetadataValue.text(reseeded)}
+               if (reseeded := summary.get("dagger_reseeded")) else {}),
             "dagger_kept": summary["dagger_kept"]}
 
 

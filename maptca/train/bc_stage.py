@@ -106,6 +106,18 @@ def fit_oracles(data: TaskData, train_eps: list, strokes: dict, dagger: DAggerCo
              for kind in dagger.oracles] if dagger.rounds else [])
 
 
+def reseeded_candidate(candidates: Sequence[Candidate], scores: Sequence[float], chosen: int) -> int:
+    """The candidate whose chain the extra seeds train again: the kept one (`chosen`), but where that is BC's, the
+    best-validated chain's (the earliest of a tie), whose retraining trains BC at the seed first anyway. Why: a
+    BC kept at seed 0 would otherwise leave the extra seeds BC alone to try, though a chain is the more likely to
+    move with the seed (lh3 on one machine: every seed-0 chain 0.27-0.39 against BC's 0.498, where another
+    machine's best candidate was a seed-2 chain; docs/experiments.md)."""
+    chains = [i for i, c in enumerate(candidates) if c.round > 0]
+    if candidates[chosen].round > 0 or not chains or not scores:
+        return chosen
+    return max(chains, key=lambda i: (scores[i], -i))
+
+
 def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: float, out_dir: Path, work_dir: Path,
                  tracker: Tracker, tags: dict[str, str], evaluation: CheckpointEval, embedder,
                  on_epoch_end=None, run_name: str = "bc_checkpoint", dagger: DAggerConfig | None = None,
@@ -114,11 +126,12 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     policy.pt, metrics.json and curves.png to `out_dir` atomically; returns the summary. `run_name`: the MLflow
     run's name, before ``/<partition>``.
 
-    With `extra_seeds`, the candidate the validation keeps at `config.seed` is trained again from scratch at each
-    of them (its whole chain: the held-out split, BC's weights and batches, the DAgger scenes its BC policy
-    drives, the retraining), and the validation then keeps the best of all the candidates. A stage's figure moves
-    by about +-0.05 with its seed, and its validation ranks the seeds as the test scenes do (lh4's chain at seeds
-    0 / 1 / 2: validation 0.747 / 0.76 / 0.689, test 0.751 / 0.80 / 0.707; docs/experiments.md).
+    With `extra_seeds`, the candidate the validation keeps at `config.seed` (where that is BC, the best chain:
+    `reseeded_candidate`) is trained again from scratch at each of them (its whole chain: the held-out split, BC's
+    weights and batches, the DAgger scenes its BC policy drives, the retraining), and the validation then keeps the
+    best of all the candidates. A stage's figure moves by about +-0.05 with its seed, and its validation ranks the
+    seeds as the test scenes do (lh4's chain at seeds 0 / 1 / 2: validation 0.747 / 0.76 / 0.689, test 0.751 /
+    0.80 / 0.707; docs/experiments.md).
 
     With `dagger.val_top`, the checkpoint is the best of that many best candidates on the validation scenes and
     `dagger.val_more_episodes` more (`revalidate_top`); with `dagger.val_ensemble_sizes` too, an ensemble of the
@@ -169,9 +182,10 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
         owners = [stage] * len(policies)   # the seed's stage each policy comes from (its sample counts)
         chosen, val_scores = select_round(policies, spec, dagger, evaluation.cache_dir) if oracles else (0, [])
         history, resumed = list(stage.result.history), stage.result.resumed_from_epoch
-        for seed in extra_seeds:   # the kept candidate's chain again, from scratch, at each further seed
-            redo, offset, seeded = candidates[chosen].chain_only(dagger), len(history), replace(config, seed=seed)
-            log.info("BC stage %s: %s again at seed %d", data.partition, candidates[chosen].name, seed)
+        again = reseeded_candidate(candidates, val_scores, chosen)
+        for seed in extra_seeds:   # that candidate's chain again, from scratch, at each further seed
+            redo, offset, seeded = candidates[again].chain_only(dagger), len(history), replace(config, seed=seed)
+            log.info("BC stage %s: %s again at seed %d", data.partition, candidates[again].name, seed)
             setup = _SeedSetup.make(data, episodes, step_embeddings, sizes, seeded, val_fraction, code_version)
             stage = _train_seed(setup, seeded, redo, fit_oracles(data, setup.train_eps, strokes, redo), spec,
                                 work_dir / f"seed{seed}", lambda row, epoch, o=offset: run(row, o + epoch),
@@ -223,7 +237,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
                    "dagger_corrections": [c.corrections for c in candidates], "dagger_val_pa_success": val_scores,
                    "dagger_revalidated": {candidates[i].name: score for i, score in pooled.items()},
                    "dagger_ensembles": ensembles, "dagger_push_expert": push_expert, "dagger_kept": kept_name,
-                   "params": params,
+                   "dagger_reseeded": candidates[again].name if extra_seeds else None, "params": params,
                    "mlflow_run_id": run.run_id, "resumed_from_epoch": result.resumed_from_epoch, "host": host_tags()}
         run({"eval/average_pa_success": ev.average_pa_success(), "eval/task_success": ev.task_success(),
              "eval/sim_unstable_episodes": ev.unstable_episodes()},
