@@ -215,7 +215,8 @@ def dagger_settings(config: BCCheckpointConfig):
 
 def dagger_trainings(config: BCCheckpointConfig) -> int:
     """The trainings of a BC stage at most: BC's, then one per DAgger round of each chain (a stall cap and an
-    oracle), then BC's and the kept chain's rounds again at each extra seed, and the push expert's."""
+    oracle), then BC's and one chain's rounds again at each extra seed (the kept chain, or the best one where BC
+    is kept), and the push expert's."""
     return (1 + config.dagger_rounds * len(dagger_settings(config).chains)
             + (1 + config.dagger_rounds) * len(config.extra_seeds) + int(config.dagger_val_push_expert))
 

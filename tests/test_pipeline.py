@@ -59,7 +59,8 @@ def test_dagger_is_map_tcas_at_the_default_preset_and_the_baselines_train_as_pub
     dagger = dagger_settings(bc)
     assert bc.dagger_rounds == 1 and dagger.chains == [(cap, oracle) for oracle in ("plain", "grasps", "grasps+place")
                                                        for cap in (1.5, None)]
-    # and the kept candidate's chain again at seeds 1 and 2: BC and its round at each; then the push expert's BC
+    # and the kept chain (where BC is kept, the best one) again at seeds 1 and 2: BC and its round at each; then
+    # the push expert's BC
     assert bc.extra_seeds == [1, 2] and dagger.val_push_expert and dagger_trainings(bc) == 7 + 2 * 2 + 1
     # the tray's releases (lh4's) are left to the demos, with the releasing hand in the VA frame; the drawer's not
     assert dagger.demo_releases == ("tray",) and bc_settings(bc)[1]["release_hands"] == ["tray"]

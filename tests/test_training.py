@@ -1345,6 +1345,50 @@ def test_bc_stage_trains_the_kept_chain_again_at_each_extra_seed_and_keeps_the_b
     assert [m.value for m in sorted(val, key=lambda m: m.step)] == scores
 
 
+def test_bc_stage_trains_the_best_chain_again_at_each_extra_seed_where_bc_is_kept(lh1, tmp_path, monkeypatch):
+    from maptca.tracking import Tracker
+    from maptca.train import bc_stage, stages
+    from maptca.train.dagger import DAggerConfig
+
+    # seed 0's validation keeps BC (the first candidate), with the real validation's scores
+    real = bc_stage.select_round
+    calls = []
+
+    def keep_bc_at_seed_0(policies, *a, **k):
+        calls.append(len(policies))
+        best, scores = real(policies, *a, **k)
+        return (0 if len(calls) == 1 else best), scores
+
+    monkeypatch.setattr(bc_stage, "select_round", keep_bc_at_seed_0)
+    dagger = DAggerConfig(rounds=1, episodes=1, num_envs=1, val_episodes=1)
+    summary = bc_stage.run_bc_stage(lh1.data, SIZES, BCConfig(epochs=2, batch_size=128, threads=1), 0.5,
+                                    tmp_path / "out", tmp_path / "work", Tracker(tmp_path / "mlflow", "maptca/lh1"),
+                                    {}, stages.CheckpointEval(1, 10_000, num_envs=1), lh1.embedder, dagger=dagger,
+                                    extra_seeds=(1,))
+    # seed 1 trains the chain (BC, then its round), not BC alone
+    assert summary["dagger_candidates"] == ["bc", "round1/stall1.5", "seed1/bc", "seed1/round1/stall1.5"]
+    assert summary["dagger_reseeded"] == "round1/stall1.5" and calls == [2, 4]
+    assert (tmp_path / "work" / "seed1" / "corrections_round1_stall1.5.pt").exists()
+    from assets_defs.training import _dagger_metadata   # and the Dagster metadata names it
+
+    assert _dagger_metadata(summary)["dagger_reseeded"].text == "round1/stall1.5"
+
+
+@pytest.mark.parametrize("chosen, scores, expected", [
+    (2, [0.5, 0.3, 0.4, 0.4], 2),      # a chain kept: that chain
+    (0, [0.5, 0.3, 0.4, 0.4], 2),      # BC kept: the best chain, the earliest of a tie
+    (0, [0.5, 0.3, 0.2, 0.45], 3),
+    (0, [], 0),                        # no validation: the kept one
+])
+def test_reseeded_candidate_is_the_kept_chain_or_where_bc_is_kept_the_best_chain(chosen, scores, expected):
+    from maptca.train.bc_stage import reseeded_candidate
+    from maptca.train.dagger import Candidate
+
+    candidates = [Candidate(0), Candidate(1, 1.5), Candidate(1, None), Candidate(1, None, oracle="grasps")]
+    assert reseeded_candidate(candidates, scores, chosen) == expected
+    assert reseeded_candidate(candidates[:1], scores[:1], 0) == 0   # BC alone: BC
+
+
 def test_bc_stage_keeps_the_best_of_its_re_validated_candidates_and_logs_their_scores(lh1, tmp_path):
     from mlflow.tracking import MlflowClient
 
