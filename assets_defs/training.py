@@ -234,10 +234,15 @@ def ppo_settings(config: DAPPOCheckpointConfig):
                        device=config.device, threads=config.threads)
 
 
-def _task_data(storage: Storage, partition: str, horizon_factor: float = 1.0, horizon: int | None = None):
-    """The partition's plan and LH_demo; the horizon given, or `horizon_factor` x the longest demo."""
+def _task_data(storage: Storage, partition: str, *, horizon_factor: float | None = None,
+               horizon: int | None = None):
+    """The partition's plan and LH_demo; the horizon given, or `horizon_factor` x the longest demo (exactly one:
+    a default factor would silently give a horizon other than the config's)."""
     from maptca.train.stages import TaskData, demo_horizon
 
+    if (horizon_factor is None) == (horizon is None):
+        raise ValueError(f"_task_data needs horizon_factor or horizon, not both or neither; got horizon_factor "
+                         f"{horizon_factor!r}, horizon {horizon!r}")
     task, objects = variant(partition)
     root = storage.dataset_path(f"maptca/lh_demo_{partition}")
     return TaskData(partition, task, tuple(objects), _load_reply(str(storage.path("planner", partition))), root,
@@ -298,7 +303,7 @@ def bc_checkpoint(context: AssetExecutionContext, config: BCCheckpointConfig, st
     from maptca.train.bc_stage import run_bc_stage
 
     partition = context.partition_key
-    data = _task_data(storage, partition, config.horizon_factor)
+    data = _task_data(storage, partition, horizon_factor=config.horizon_factor)
     bc, sizes = bc_settings(config)
     out = storage.path("bc_checkpoint", partition)
     epochs = config.epochs * dagger_trainings(config)

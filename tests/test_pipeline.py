@@ -75,6 +75,14 @@ def test_dagger_is_map_tcas_at_the_default_preset_and_the_baselines_train_as_pub
     assert BCCheckpointConfig(**run_config("smoke")["ops"]["bc_checkpoint"]["config"]).dagger_rounds == 0
 
 
+@pytest.mark.parametrize("kwargs", [{}, {"horizon_factor": 1.5, "horizon": 300}])
+def test_training_task_data_needs_exactly_one_of_its_horizon_or_its_factor(kwargs):
+    from assets_defs.training import _task_data
+
+    with pytest.raises(ValueError, match="horizon_factor or horizon"):
+        _task_data(Storage(), "lh1", **kwargs)
+
+
 def test_dappo_validates_against_bc_for_map_tca_at_the_default_preset_only():
     from assets_defs.baselines import BaselineCheckpointConfig
     from assets_defs.resources import Storage
