@@ -246,7 +246,7 @@ def _task_data(storage: Storage, partition: str, *, horizon_factor: float | None
     task, objects = variant(partition)
     root = storage.dataset_path(f"maptca/lh_demo_{partition}")
     return TaskData(partition, task, tuple(objects), _load_reply(str(storage.path("planner", partition))), root,
-                    horizon or demo_horizon(root, horizon_factor))
+                    demo_horizon(root, horizon_factor) if horizon is None else horizon)
 
 
 def training_tags(context: AssetExecutionContext, method: str, code_version: str) -> dict[str, str]:
