@@ -104,8 +104,10 @@ def grasp_yaw(obj: ObjectSpec, obj_yaw: float, radial: float) -> float:
 
 
 def plan_grasp(obj: ObjectSpec, obj_pos: np.ndarray, obj_yaw: float, base_pos: np.ndarray,
-               side: str, table_z: float) -> GraspPlan:
-    """Plans a palm-down power grasp of `obj` lying at (obj_pos, obj_yaw)."""
+               side: str, table_z: float, thumb_back: float = 0.0) -> GraspPlan:
+    """Plans a palm-down power grasp of `obj` lying at (obj_pos, obj_yaw). `thumb_back` (m) sets the thumb's
+    placed (pre) pose that much further behind the object's near side, for objects whose top its middle link
+    would strike on the way down (`HANDLES` in `maptca.teleop.scripted`)."""
     radial = float(np.arctan2(obj_pos[1] - base_pos[1], obj_pos[0] - base_pos[0]))
     yaw = grasp_yaw(obj, obj_yaw, radial)
     quat = palm_down_quat(yaw)
@@ -131,7 +133,7 @@ def plan_grasp(obj: ObjectSpec, obj_pos: np.ndarray, obj_yaw: float, base_pos: n
     depth_table = table_z + 0.012 - (palm_face_z - PALM_FACE)   # 1.2 cm above the table
     contact_x = max(PALM_FACE - CLEARANCE - min(hz, 0.05), depth_table)
     pre_x = max(contact_x - 0.01, depth_table)
-    thumb_pre = thumb_joints_for(pre_x, NEAR_SIDE_Z - 0.018, side)
+    thumb_pre = thumb_joints_for(pre_x, NEAR_SIDE_Z - 0.018 - thumb_back, side)
     thumb_in = thumb_joints_for(contact_x, NEAR_SIDE_Z + 0.015, side)
     return GraspPlan(yaw=yaw, quat=quat, site_pos=site_pos, object_in_site=object_in_site,
                      hand_pre=_hand(FINGERS_PRE, thumb_pre), hand_fingers=_hand(FINGERS_CLOSED, thumb_pre),

@@ -43,7 +43,13 @@ POUR_TIP_ABOVE = 0.06   # m: the spout tip is servoed this far above the cup's m
 # per-arm drop point in shared containers: (dx, dy toward the arm's own side) from the centre, m
 # bodies grasped by a handle bar (site "{body}_handle"): bar half extents, and the depth of the surface below
 # the bar that the thumb must clear (None: the table)
-HANDLES = {"kettle": ((0.011, 0.045, 0.011), 0.055), "cup": ((0.007, 0.02, 0.016), None)}
+# Handles grasped as bars: (half extents, how far below the handle's site the thumb may reach (None: to the
+# table), how much further behind the near side the thumb waits while the hand comes down). With the thumb where a
+# free bar's would wait, its middle link struck the cup handle's top on the way down in every scripted grasp (12
+# of 12 scenes), tilting the cup by 23-27 degrees before the fingers closed; 2.5 cm further back it struck in none
+# and every grasp and lift still succeeded (docs/experiments.md, "lh3's grasps"). The kettle's loop is struck
+# wherever the thumb waits (0, 2.5 and 4 cm back measured), so it keeps the bar's pose.
+HANDLES = {"kettle": ((0.011, 0.045, 0.011), 0.055, 0.0), "cup": ((0.007, 0.02, 0.016), None, 0.025)}
 DROP_OFFSETS = {"bowl": (0.0, 0.035), "drawer": (0.0, 0.06), "tray": (-0.01, 0.055)}
 
 
@@ -156,11 +162,11 @@ class ScriptedOperator:
         yaw = yaw_of(env.data.xquat[bid])
         if body in HANDLES:
             # taken by its handle: a bar along the body's y axis, planned like a thin box
-            half, below = HANDLES[body]
+            half, below, thumb_back = HANDLES[body]
             site = env.data.site_xpos[env.h.site_id[f"{body}_handle"]].copy()
             bar = ObjectSpec(f"{body}_handle", "fixture", "box", half, 0.02, (0, 0, 0, 1))
             surface = env.h.table_z if below is None else site[2] - below
-            return plan_grasp(bar, site, yaw, base, arm, surface)
+            return plan_grasp(bar, site, yaw, base, arm, surface, thumb_back)
         return plan_grasp(self._spec(body), env.data.xpos[bid].copy(), yaw, base, arm, env.h.table_z)
 
     def grasp_preset(self, arm: str, body: str) -> GraspPlan:
