@@ -1,8 +1,10 @@
 """The scripted operator performs whole LH tasks through the task-space layer and records them."""
 
+import numpy as np
 import pytest
 
 from maptca.sim.env import BimanualEnv, EnvConfig
+from maptca.sim.plans import PAStep
 from maptca.teleop.scripted import ScriptedOperator, run_pa
 
 
@@ -42,3 +44,33 @@ def test_scripted_operator_pulls_the_closed_drawer_open_with_either_arm():
         ep = run_pa(env, "pull", arm)
         assert ep.pa_results == {f"{arm}/pull/drawer": True}
         assert env.pred.drawer_opening() >= 0.10
+
+
+def _hand_touches(env, arm: str, body: str) -> bool:
+    """Whether any geom of `arm`'s robot bodies is in contact with `body` (or a geom attached to it) now."""
+    m, d = env.model, env.data
+    root = env.h.body_id[body]
+    for c in d.contact[:d.ncon]:
+        b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+        for mine, other in ((b1, b2), (b2, b1)):
+            if m.body_rootid[other] == root and m.body(mine).name.startswith(f"{arm}_"):
+                return True
+    return False
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_the_thumb_clears_the_cup_handle_while_the_hand_comes_down(seed):
+    # With the thumb where a free bar's waits, its middle link struck the handle's top on the way down in every
+    # scripted grasp and tilted the cup by 23-27 degrees before the fingers closed (HANDLES).
+    env = BimanualEnv(EnvConfig(task="lh3", action_mode="task"))
+    env.reset(seed=seed)
+    op = ScriptedOperator(env, frame_extras=lambda: {"touch": _hand_touches(env, "left", "cup")})
+    ep = op.run_steps((PAStep("left", "grasp", "cup"), PAStep("left", "lift", "cup")))
+    assert ep.success, ep.pa_results
+    closure = np.array([f["command"][6] for f in ep.frames])   # the left arm's closure command
+    touch = np.array([f["touch"] for f in ep.frames])
+    placed = np.flatnonzero(closure >= 1 / 3 - 1e-9)[0]   # the thumb is placed; the descent follows
+    wrap = np.flatnonzero(closure > 1 / 3 + 1e-6)[0]       # the fingers start to wrap at the bottom
+    assert wrap - placed > 5                               # the descent is under test, not a frame or two
+    assert not touch[:wrap].any(), np.flatnonzero(touch[:wrap])
+    assert touch[wrap:].any()                              # the contact check sees the grasp itself
