@@ -58,19 +58,23 @@ def _hand_touches(env, arm: str, body: str) -> bool:
     return False
 
 
-@pytest.mark.parametrize("seed", [0, 3])
-def test_the_thumb_clears_the_cup_handle_while_the_hand_comes_down(seed):
-    # With the thumb where a free bar's waits, its middle link struck the handle's top on the way down in every
-    # scripted grasp and tilted the cup by 23-27 degrees before the fingers closed (HANDLES).
+@pytest.mark.parametrize("arm, body, seed", [("left", "cup", 0), ("left", "cup", 3), ("right", "kettle", 0)])
+def test_the_thumb_clears_a_handle_while_the_hand_comes_down(arm, body, seed):
+    # With the thumb where a free bar's waits, its middle link struck the handle on the way down in every
+    # scripted grasp, tilting the cup by 23-27 degrees before the fingers closed (HANDLES).
     env = BimanualEnv(EnvConfig(task="lh3", action_mode="task"))
     env.reset(seed=seed)
-    op = ScriptedOperator(env, frame_extras=lambda: {"touch": _hand_touches(env, "left", "cup")})
-    ep = op.run_steps((PAStep("left", "grasp", "cup"), PAStep("left", "lift", "cup")))
+    site = env.h.site_id[f"{arm}_grasp"]
+    op = ScriptedOperator(env, frame_extras=lambda: {"touch": _hand_touches(env, arm, body),
+                                                     "site_z": float(env.data.site_xpos[site][2])})
+    ep = op.run_steps((PAStep(arm, "grasp", body), PAStep(arm, "lift", body)))
     assert ep.success, ep.pa_results
-    closure = np.array([f["command"][6] for f in ep.frames])   # the left arm's closure command
+    closure = np.array([f["command"][6 if arm == "left" else 13] for f in ep.frames])
     touch = np.array([f["touch"] for f in ep.frames])
+    site_z = np.array([f["site_z"] for f in ep.frames])
     placed = np.flatnonzero(closure >= 1 / 3 - 1e-9)[0]   # the thumb is placed; the descent follows
     wrap = np.flatnonzero(closure > 1 / 3 + 1e-6)[0]       # the fingers start to wrap at the bottom
-    assert wrap - placed > 5                               # the descent is under test, not a frame or two
-    assert not touch[:wrap].any(), np.flatnonzero(touch[:wrap])
+    coming_down = np.flatnonzero(site_z[:wrap] > site_z[wrap] + 0.01)   # over a centimetre above the bottom
+    assert (coming_down >= placed).sum() > 5               # the descent with the thumb placed is under test
+    assert not touch[coming_down].any(), coming_down[touch[coming_down]]
     assert touch[wrap:].any()                              # the contact check sees the grasp itself

@@ -41,15 +41,14 @@ PULL_HOOK_CLOSURE = 0.6     # how far the hooking fingers curl (fraction of the 
 PUSH_TOL = 0.015        # m: a held object slid into a zone is re-aimed until it is this close to the centre
 POUR_TIP_ABOVE = 0.06   # m: the spout tip is servoed this far above the cup's mouth
 # per-arm drop point in shared containers: (dx, dy toward the arm's own side) from the centre, m
-# bodies grasped by a handle bar (site "{body}_handle"): bar half extents, and the depth of the surface below
-# the bar that the thumb must clear (None: the table)
-# Handles grasped as bars: (half extents, how far below the handle's site the thumb may reach (None: to the
-# table), how much further behind the near side the thumb waits while the hand comes down). With the thumb where a
-# free bar's would wait, its middle link struck the cup handle's top on the way down in every scripted grasp (12
-# of 12 scenes), tilting the cup by 23-27 degrees before the fingers closed; 2.5 cm further back it struck in none
-# and every grasp and lift still succeeded (docs/experiments.md, "lh3's grasps"). The kettle's loop is struck
-# wherever the thumb waits (0, 2.5 and 4 cm back measured), so it keeps the bar's pose.
-HANDLES = {"kettle": ((0.011, 0.045, 0.011), 0.055, 0.0), "cup": ((0.007, 0.02, 0.016), None, 0.025)}
+# Bodies grasped by a handle bar (site "{body}_handle"): (the bar's half extents, how far below the site the thumb
+# may reach (None: to the table), how much further behind the bar's near side the thumb waits while the hand comes
+# down). Where a free bar's thumb waits, its middle link struck the handle on the way down in nearly every
+# scripted grasp (the cup's in 12 of 12 scenes, the kettle's in 11), tilting the cup by 23-27 degrees and the
+# kettle by 9-14 before the fingers closed. Set back (the cup's 2.5 cm; the kettle's 4, as at 2.5 its tip still
+# landed on the bar) they struck in none, the kettle's thumb touching only its lid at the bottom, and every grasp
+# and lift succeeded (docs/experiments.md, "lh3's grasps").
+HANDLES = {"kettle": ((0.011, 0.045, 0.011), 0.055, 0.04), "cup": ((0.007, 0.02, 0.016), None, 0.025)}
 DROP_OFFSETS = {"bowl": (0.0, 0.035), "drawer": (0.0, 0.06), "tray": (-0.01, 0.055)}
 
 
