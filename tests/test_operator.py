@@ -5,6 +5,8 @@ import pytest
 
 from maptca.sim.env import BimanualEnv, EnvConfig
 from maptca.sim.plans import PAStep
+from maptca.sim.robot import ARMS
+from maptca.sim.task_space import CMD_PER_ARM
 from maptca.teleop.scripted import ScriptedOperator, run_pa
 
 
@@ -46,18 +48,6 @@ def test_scripted_operator_pulls_the_closed_drawer_open_with_either_arm():
         assert env.pred.drawer_opening() >= 0.10
 
 
-def _hand_touches(env, arm: str, body: str) -> bool:
-    """Whether any geom of `arm`'s robot bodies is in contact with `body` (or a geom attached to it) now."""
-    m, d = env.model, env.data
-    root = env.h.body_id[body]
-    for c in d.contact[:d.ncon]:
-        b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-        for mine, other in ((b1, b2), (b2, b1)):
-            if m.body_rootid[other] == root and m.body(mine).name.startswith(f"{arm}_"):
-                return True
-    return False
-
-
 @pytest.mark.parametrize("arm, body, seed", [("left", "cup", 0), ("left", "cup", 3), ("right", "kettle", 0)])
 def test_the_thumb_clears_a_handle_while_the_hand_comes_down(arm, body, seed):
     # With the thumb where a free bar's waits, its middle link struck the handle on the way down in every
@@ -65,11 +55,11 @@ def test_the_thumb_clears_a_handle_while_the_hand_comes_down(arm, body, seed):
     env = BimanualEnv(EnvConfig(task="lh3", action_mode="task"))
     env.reset(seed=seed)
     site = env.h.site_id[f"{arm}_grasp"]
-    op = ScriptedOperator(env, frame_extras=lambda: {"touch": _hand_touches(env, arm, body),
+    op = ScriptedOperator(env, frame_extras=lambda: {"touch": env.pred.touched_by(arm, body),
                                                      "site_z": float(env.data.site_xpos[site][2])})
     ep = op.run_steps((PAStep(arm, "grasp", body), PAStep(arm, "lift", body)))
     assert ep.success, ep.pa_results
-    closure = np.array([f["command"][6 if arm == "left" else 13] for f in ep.frames])
+    closure = np.array([f["command"][ARMS.index(arm) * CMD_PER_ARM + 6] for f in ep.frames])
     touch = np.array([f["touch"] for f in ep.frames])
     site_z = np.array([f["site_z"] for f in ep.frames])
     placed = np.flatnonzero(closure >= 1 / 3 - 1e-9)[0]   # the thumb is placed; the descent follows

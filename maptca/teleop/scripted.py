@@ -13,7 +13,7 @@ when the steps it waits for are finished.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Iterator
+from typing import Callable, Iterator, NamedTuple
 
 import mujoco
 import numpy as np
@@ -40,15 +40,24 @@ PULL_HOOK = (-0.085, -0.03)  # grasp site relative to the drawer handle (dx, dz)
 PULL_HOOK_CLOSURE = 0.6     # how far the hooking fingers curl (fraction of the power grasp)
 PUSH_TOL = 0.015        # m: a held object slid into a zone is re-aimed until it is this close to the centre
 POUR_TIP_ABOVE = 0.06   # m: the spout tip is servoed this far above the cup's mouth
+
+
+class Handle(NamedTuple):
+    """A body grasped by its handle bar (site "{body}_handle"), planned like a thin box."""
+
+    half: tuple[float, float, float]   # the bar's half extents (m)
+    below: float | None                # how far below the site the thumb may reach (None: to the table)
+    thumb_back: float                  # how much further behind the bar's near side the thumb waits (m)
+
+
+# Where a free bar's thumb waits, its middle link struck the handle on the way down in nearly every scripted grasp
+# (the cup's in 12 of 12 scenes, the kettle's in 11), tilting the cup by 23-27 degrees and the kettle by 9-14 before
+# the fingers closed. Set back (the cup's 2.5 cm; the kettle's 4, as at 2.5 its tip still landed on the bar) they
+# struck in none, the kettle's thumb touching only its lid at the bottom, and every grasp and lift succeeded
+# (docs/experiments.md, "lh3's grasps").
+HANDLES = {"kettle": Handle((0.011, 0.045, 0.011), 0.055, 0.04), "cup": Handle((0.007, 0.02, 0.016), None, 0.025)}
+
 # per-arm drop point in shared containers: (dx, dy toward the arm's own side) from the centre, m
-# Bodies grasped by a handle bar (site "{body}_handle"): (the bar's half extents, how far below the site the thumb
-# may reach (None: to the table), how much further behind the bar's near side the thumb waits while the hand comes
-# down). Where a free bar's thumb waits, its middle link struck the handle on the way down in nearly every
-# scripted grasp (the cup's in 12 of 12 scenes, the kettle's in 11), tilting the cup by 23-27 degrees and the
-# kettle by 9-14 before the fingers closed. Set back (the cup's 2.5 cm; the kettle's 4, as at 2.5 its tip still
-# landed on the bar) they struck in none, the kettle's thumb touching only its lid at the bottom, and every grasp
-# and lift succeeded (docs/experiments.md, "lh3's grasps").
-HANDLES = {"kettle": ((0.011, 0.045, 0.011), 0.055, 0.04), "cup": ((0.007, 0.02, 0.016), None, 0.025)}
 DROP_OFFSETS = {"bowl": (0.0, 0.035), "drawer": (0.0, 0.06), "tray": (-0.01, 0.055)}
 
 
@@ -161,11 +170,11 @@ class ScriptedOperator:
         yaw = yaw_of(env.data.xquat[bid])
         if body in HANDLES:
             # taken by its handle: a bar along the body's y axis, planned like a thin box
-            half, below, thumb_back = HANDLES[body]
+            handle = HANDLES[body]
             site = env.data.site_xpos[env.h.site_id[f"{body}_handle"]].copy()
-            bar = ObjectSpec(f"{body}_handle", "fixture", "box", half, 0.02, (0, 0, 0, 1))
-            surface = env.h.table_z if below is None else site[2] - below
-            return plan_grasp(bar, site, yaw, base, arm, surface, thumb_back)
+            bar = ObjectSpec(f"{body}_handle", "fixture", "box", handle.half, 0.02, (0, 0, 0, 1))
+            surface = env.h.table_z if handle.below is None else site[2] - handle.below
+            return plan_grasp(bar, site, yaw, base, arm, surface, handle.thumb_back)
         return plan_grasp(self._spec(body), env.data.xpos[bid].copy(), yaw, base, arm, env.h.table_z)
 
     def grasp_preset(self, arm: str, body: str) -> GraspPlan:
