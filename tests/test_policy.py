@@ -5,6 +5,7 @@ task-space command)."""
 from __future__ import annotations
 
 import math
+import re
 
 import mujoco
 import numpy as np
@@ -188,6 +189,30 @@ def test_a_hidden_pose_is_left_out_of_the_demo_statistics_and_read_by_the_policy
     assert torch.isfinite(mean).all() and torch.isfinite(value).all()
     torch.testing.assert_close((mean, value), pol(at_mean, progress, r_now))
     assert not torch.allclose(mean[0], pol(va, progress, r_now)[0][0])   # the hidden entries did count
+
+
+def test_a_policy_reads_its_ignored_va_features_as_their_mean_and_round_trips_them():
+    """va_ignored (the push expert's): whatever those features hold, the output is the one for their mean; every
+    other feature still counts. Sorted, saved in the dict only when set (older run keys hold), checked."""
+    pol = _policy(va_ignored=[16, 3, 4])
+    assert pol.config.va_ignored == (3, 4, 16) and "va_ignored" not in TCAConfig(**SIZES).to_dict()
+    assert TCAConfig(**pol.config.to_dict()) == pol.config and pol.config.to_dict()["va_ignored"] == [3, 4, 16]
+    va, progress, r_now = _inputs(2)
+    moved, at_mean, read = va.clone(), va.clone(), va.clone()
+    moved[..., [3, 4, 16]] += 10.0
+    at_mean[..., [3, 4, 16]] = pol.va_mean[[3, 4, 16]]
+    read[..., 5] += 10.0
+    out = pol(va, progress, r_now)
+    torch.testing.assert_close(out, pol(moved, progress, r_now))
+    torch.testing.assert_close(out, pol(at_mean, progress, r_now))
+    assert not torch.allclose(out[0], pol(read, progress, r_now)[0])
+    plain = _policy()
+    plain.load_state_dict(pol.state_dict())   # the mask is the config's, not a weight: the state dicts match
+    assert not torch.allclose(plain(moved, progress, r_now)[0], out[0])
+    for bad in ([F], [-1], [2, 2], [True], "3"):
+        with pytest.raises(ValueError, match=rf"TCAConfig.va_ignored must be distinct feature indices in \[0, "
+                                             rf"va_dim {F}\); got {re.escape(repr(bad))}"):
+            TCAConfig(**SIZES, va_ignored=bad)
 
 
 # --- the loss terms against hand-computed numbers ---------------------------------------------------------------

@@ -35,7 +35,7 @@ def lh2(task_data):
     return t
 
 
-def test_push_routes_send_each_free_push_to_the_expert_and_nothing_else():
+def test_push_routes_send_each_push_to_the_expert_and_nothing_else():
     from maptca.sim.plans import reference_plan
     from maptca.train.push_expert import push_routes
 
@@ -44,10 +44,28 @@ def test_push_routes_send_each_free_push_to_the_expert_and_nothing_else():
     routes, arms = push_routes(plan, 12)
     assert routes == [int(i == push) for i in range(len(plan))] + [0] * (12 - len(plan))
     assert arms[:len(plan)] == [("left", "right").index(s.arm) for s in plan] and len(arms) == 12
-    assert push_routes(reference_plan("lh3"), 12)[0] == [0] * 12   # the cup is pushed in the hand: not free
+    lh3 = reference_plan("lh3")   # the cup is pushed in the hand (not a free push): the expert's too
+    assert push_routes(lh3, 12)[0] == [int(s.pa == "push") for s in lh3] + [0] * (12 - len(lh3))
+    assert sum(push_routes(lh3, 12)[0]) == 1
     assert push_routes(reference_plan("lh1"), 12)[0] == [0] * 12
     with pytest.raises(ValueError, match="the plan has 9 steps, more than max_plan_steps 4"):
         push_routes(plan, 4)
+
+
+def test_the_push_expert_ignores_the_clocks_every_orientation_and_what_no_push_moves():
+    """lh3 (the kettle, then the cup the left hand carries and pushes): the kettle's pose, the cup's orientation,
+    the time and both clocks; lh2 (both items ride in the drawer it closes): only the orientations and clocks."""
+    from maptca.policy.features import push_expert_ignored
+    from maptca.sim.plans import reference_plan
+
+    clocks = lambda n: list(range(7 * n, 7 * n + 3))   # the time, then each arm's phase clock
+    assert push_expert_ignored(reference_plan("lh3"), ["kettle", "cup"]) == tuple(
+        list(range(7)) + [10, 11, 12, 13] + clocks(2))
+    assert push_expert_ignored(reference_plan("lh2"), ["obj_a", "obj_b", "drawer"]) == tuple(
+        [7 * b + k for b in range(3) for k in range(3, 7)] + clocks(3))
+    # a body the VA does not observe moves nothing it holds; with no push every pose is ignored
+    assert push_expert_ignored(reference_plan("lh3"), ["kettle"]) == tuple(range(7)) + tuple(clocks(1))
+    assert push_expert_ignored(reference_plan("lh1"), ["obj_a", "obj_b"]) == tuple(range(14)) + tuple(clocks(2))
 
 
 def test_a_by_step_ensemble_drives_each_arm_by_the_member_its_active_step_is_routed_to(lh2, tmp_path):
@@ -167,7 +185,7 @@ def test_bc_stage_keeps_the_push_expert_where_it_validates_higher_and_dappo_tune
     assert np.isfinite([v.float().sum().item() for v in tuned.state_dict().values()]).all()
 
 
-def test_the_push_expert_is_only_offered_on_a_plan_with_a_free_push(task_data, tmp_path):
+def test_the_push_expert_is_only_offered_on_a_plan_with_a_push(task_data, tmp_path):
     from maptca.tracking import Tracker
     from maptca.train import bc_stage, stages
     from maptca.train.dagger import DAggerConfig

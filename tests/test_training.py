@@ -1450,7 +1450,7 @@ def test_bc_stage_shows_the_releasing_hands_on_a_plan_with_gentle_releases(task_
     assert summary["eval"]["episodes"] == 1
 
 
-def test_bc_stage_shows_no_hand_and_hides_nothing_on_a_plan_without_a_free_push(lh1, tmp_path):
+def test_bc_stage_shows_no_hand_and_hides_nothing_on_a_plan_without_a_push(lh1, tmp_path):
     """lh1 has no push, and lets go into a bowl: push_hands, hide_pushed and release_hands asked for change neither
     its policy's VA nor its run keys."""
     from maptca.tracking import Tracker
@@ -1642,7 +1642,8 @@ def test_the_demos_push_frames_are_relabelled_with_the_strokes_label_from_the_ha
     progress = np.zeros((T, 2, 3))
     progress[:5, 0, 1] = 1.0    # the right arm's grasp first (of another body), then its push
     progress[5:, 1, 1] = 1.0
-    e = DemoEpisode(va, progress, np.zeros(T), action)
+    hands = np.stack([np.zeros((T, 3)), pushing_hand(va, 1)], 1)
+    e = DemoEpisode(va, progress, np.zeros(T), action, hands=hands)
     steps = [PAStep("right", "grasp", "obj_a", None), PAStep("right", "push", "drawer", None)]
     strokes = fit_strokes([e], steps, ["drawer"])
     assert list(strokes) == [1]
@@ -1654,7 +1655,7 @@ def test_the_demos_push_frames_are_relabelled_with_the_strokes_label_from_the_ha
         if t < 5:
             np.testing.assert_array_equal(out.action[t], action[t])
             continue
-        np.testing.assert_allclose(out.action[t, 10:13], strokes[1].label(va[t], pushing_hand(va[t], 1)))
+        np.testing.assert_allclose(out.action[t, 10:13], strokes[1].label(va[t], hands[t, 1]))
         np.testing.assert_allclose(out.action[t, 13:19], strokes[1].rotation)
         assert out.action[t, 19] == strokes[1].closure
         np.testing.assert_array_equal(out.action[t, :10], action[t, :10])
@@ -1816,3 +1817,69 @@ def test_bc_stage_keeps_an_ensemble_that_validates_above_its_best_candidate_and_
             assert any(k.startswith(f"members.{i}.{group}") for k in full), (i, group, full)
     assert "log_std" in full and not any(k.endswith(FIXED_BUFFERS) for k in full)
     assert policy_digest(tuned) != policy_digest(saved)
+
+
+def test_a_carried_push_is_labelled_down_then_toward_where_the_demos_left_the_object_from_the_hand():
+    """`fit_carry_strokes` fits only a push of an object its arm grasped (the cup slid along in the hand, not a
+    drawer): its resting height from the demos' first frames, its destination from their last, the rotation over
+    the step, the hand's grip on it. The label, from where the hand is: down while the object is above the table,
+    then toward the destination, at most `CARRY_LEAD` from the hand; `relabel_pushes` writes it on the step's
+    frames and the oracle labels the same from the policy env's hands, but not where the hand has lost the
+    object."""
+    from maptca.sim.plans import PAStep
+    from maptca.train.carry import CARRY_LEAD, SET_DOWN_GAP, SLIDE_PRESS, fit_carry_strokes
+    from maptca.train.demos import DemoEpisode
+    from maptca.train.oracle import KeyposeOracle, relabel_pushes
+
+    T = 12
+    steps = [PAStep("left", "grasp", "cup", None), PAStep("left", "push", "cup", "person_zone")]
+
+    def demo(end_x):
+        """The cup (VA: 7 + time + 2 clocks) rests at 0.74, is grasped (frames 0-3), set down and slid to x."""
+        va = np.zeros((T, 10))
+        va[:, 0] = np.concatenate([np.full(6, 0.2), np.linspace(0.2, end_x, 6)])
+        va[:, 2] = np.concatenate([[0.74] * 2, [0.84] * 2, [0.80, 0.76], [0.742] * 6])
+        progress = np.zeros((T, 2, 3))
+        progress[:4, 0, 1] = 1.0
+        progress[4:, 1, 1] = 1.0
+        action = np.random.default_rng(int(end_x * 100)).normal(size=(T, 20))
+        hands = np.stack([va[:, :3] + [0.02, 0.07, 0.01], np.zeros((T, 3))], 1)
+        return DemoEpisode(va, progress, np.zeros(T), action, hands=hands)
+
+    demos = [demo(0.30), demo(0.34)]
+    strokes = fit_carry_strokes(demos, steps, ["cup"])
+    assert list(strokes) == [1]
+    stroke = strokes[1]
+    assert stroke.rest_z == pytest.approx(0.74) and stroke.closure == 1.0
+    np.testing.assert_allclose(stroke.destination, [0.32, 0.0], atol=1e-6)
+    np.testing.assert_allclose(stroke.rotation, np.concatenate([d.action[4:, 3:9] for d in demos]).mean(0))
+    free = [PAStep("left", "grasp", "obj_a", None), PAStep("left", "push", "cup", None)]
+    assert fit_carry_strokes(demos, free, ["cup"]) == {}
+
+    hand = np.array([0.22, 0.07, 0.85])
+    va = np.zeros(10)
+    va[:3] = [0.2, 0.0, 0.84]                                         # 10 cm up: down, by the lead
+    np.testing.assert_allclose(stroke.label(va, hand), hand - [0, 0, CARRY_LEAD], atol=1e-9)
+    va[2] = 0.74 + 0.02                                                # nearly down: the rest of the way
+    np.testing.assert_allclose(stroke.label(va, hand), hand + [0, 0, SET_DOWN_GAP - 0.02], atol=1e-9)
+    va[2] = 0.74 + 0.004                                               # on the table: toward the destination
+    np.testing.assert_allclose(stroke.label(va, hand), hand + np.array([1.0, 0, 0]) * CARRY_LEAD, atol=1e-3)
+    va[0] = 0.31                                                       # 1 cm short: the rest of the way
+    np.testing.assert_allclose(stroke.label(va, hand), hand + [0.01, 0, SLIDE_PRESS - 0.004], atol=1e-9)
+
+    (out,) = relabel_pushes(demos[:1], steps, strokes)
+    for t in range(T):
+        want = stroke.action(demos[0].va[t], demos[0].hands[t, 0]) if t >= 4 else demos[0].action[t, :10]
+        np.testing.assert_allclose(out.action[t, :10], want)
+        np.testing.assert_array_equal(out.action[t, 10:], demos[0].action[t, 10:])
+    np.testing.assert_allclose(stroke.grip, [0.02, 0.07, 0.01], atol=1e-9)
+    oracle = KeyposeOracle.fit(demos, steps, ["cup"], strokes=strokes)
+    assert oracle.identity == "1:push~trajectory~carry"
+    progress = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    held = va[:3] + stroke.grip + [0.0, 0.02, 0.0]                     # 2 cm off the demos' grip: still carried
+    hands = np.stack([held, np.zeros(3)])
+    label = oracle.label(va, progress, {}, hands=hands)
+    np.testing.assert_allclose(label[:10], np.concatenate([stroke.label(va, held), stroke.rotation, [1.0]]))
+    assert np.isnan(label[10:]).all()
+    hands[0] += [0.0, 0.02, 0.0]                                        # 4 cm off: dropped, nothing to push
+    assert stroke.action(va, hands[0]) is None and oracle.label(va, progress, {}, hands=hands) is None

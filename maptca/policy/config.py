@@ -32,6 +32,8 @@ class TCAConfig:
         release_hands: the containers (`MOVABLE_CONTAINERS`: "tray", "drawer") on whose releases the VA frame
             holds the releasing arm's hand closure (`VAFeatures`, `gentle_release_rows`); () none. True, as older
             checkpoints hold it, is both.
+        va_ignored: VA features (indices into a frame) the policy does not read: each is taken as its demos' mean
+            (0 once normalised). The push expert's (`maptca.policy.features.push_expert_ignored`).
     """
 
     va_dim: int
@@ -53,6 +55,7 @@ class TCAConfig:
     push_hands: bool = False
     hide_pushed: bool = False
     release_hands: tuple[str, ...] = ()
+    va_ignored: tuple[int, ...] = ()
 
     def __post_init__(self):
         positive = ("va_dim", "action_dim", "plan_token_dim", "progress_dim", "max_plan_steps", "demo_tokens",
@@ -74,11 +77,18 @@ class TCAConfig:
                              f"{self.demo_token_dim!r}")
         check_push_options(self.push_hands, self.hide_pushed)
         self.release_hands = release_containers("TCAConfig.release_hands", self.release_hands)
+        ignored = self.va_ignored
+        if isinstance(ignored, (str, bytes)) or not isinstance(ignored, (list, tuple)) or any(
+                not isinstance(k, int) or isinstance(k, bool) or not 0 <= k < self.va_dim for k in ignored) \
+                or len(set(ignored)) < len(ignored):
+            raise ValueError(f"TCAConfig.va_ignored must be distinct feature indices in [0, va_dim {self.va_dim}); "
+                             f"got {ignored!r}")
+        self.va_ignored = tuple(sorted(ignored))
 
     def to_dict(self) -> dict:
-        out = {**asdict(self), "release_hands": list(self.release_hands)}
+        out = {**asdict(self), "release_hands": list(self.release_hands), "va_ignored": list(self.va_ignored)}
         # added later: left out at their defaults, so that older run keys and files still hold
-        for name in ("push_hands", "hide_pushed", "release_hands"):
+        for name in ("push_hands", "hide_pushed", "release_hands", "va_ignored"):
             if not out[name]:
                 del out[name]
         return out

@@ -36,8 +36,9 @@ from maptca.sim.robot import ARMS
 BLEND_RULES = ("mean", "medoid")        # the rules that combine every member's command for every step
 COMBINE_RULES = BLEND_RULES + ("by_step",)
 PUSH_HAND_FEATURES = 3 * len(ARMS)   # what `push_hands` adds to the end of a VA frame (`VAFeatures`)
-# the fields a member with the pushing hands may differ in from one without (its frame and demo tokens are wider)
-PUSH_HAND_FIELDS = ("push_hands", "va_dim", "demo_token_dim")
+# the fields a member with the pushing hands may differ in from one without (its frame and demo tokens are wider,
+# and the push expert reads only what a push depends on: `push_expert_ignored`)
+PUSH_HAND_FIELDS = ("push_hands", "va_dim", "demo_token_dim", "va_ignored")
 
 
 class TCAEnsemble(nn.Module):

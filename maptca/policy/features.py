@@ -18,6 +18,7 @@ loss) and from the live env (online, for DA-PPO and evaluation):
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -104,7 +105,7 @@ class VAFeatures:
         alike, and the cloned hand opened part-way, closed again and held on (docs/experiments.md, "lh4's second
         release"). The signal is small where the fingers wrap the object (lh4's demos: 0.74-0.81 held, 0.82
         opened to 2/3, about 0.3 fully open); a non-zero entry also says that the arm is on such a release.
-        `push_rows`: per arm (`ARMS` order), the plan rows of its free pushes (`push_rows`); given, the frame ends with
+        `push_rows`: per arm (`ARMS` order), the plan rows of its pushes (`push_rows`); given, the frame ends with
         each arm's grasp-site position (6,) while one of them is active, zeros otherwise. Why: a push is a path
         through phases the objects do not show (over the handle, down behind it, through it); without its hand
         the policy can tell them apart only by the clock, and it pushes half-way and drags the drawer back (README).
@@ -140,9 +141,7 @@ class VAFeatures:
         self.hidden = {int(i): sorted(set(b)) for i, b in (hidden or {}).items() if len(b)}
         if any(not 0 <= b < n_bodies for bs in self.hidden.values() for b in bs):
             raise ValueError(f"hidden bodies must be in [0, {n_bodies}); got {dict(hidden)!r}")
-        if robot_state or push_rows is not None:
-            model = compile_scene(task)
-            self.fk = {arm: ArmIK(model, arm) for arm in ARMS}
+        self.task = task
         self.n_bodies, self.horizon = n_bodies, horizon
         self.dim = (7 * n_bodies + 1 + len(ARMS) + (88 + 2 * 9 + 2 * 3 * n_bodies if robot_state else 0)
                     + (len(ARMS) if release_rows is not None else 0)
@@ -196,6 +195,17 @@ class VAFeatures:
             parts.append(hiding)
         return np.concatenate(parts).astype(np.float32)
 
+    @functools.cached_property
+    def fk(self) -> dict[str, ArmIK]:
+        """Per arm, forward kinematics of the task's scene (compiled on first use: only the robot state, the
+        pushing hands and `hand_positions` need it)."""
+        model = compile_scene(self.task)
+        return {arm: ArmIK(model, arm) for arm in ARMS}
+
+    def hand_positions(self, states: np.ndarray) -> np.ndarray:
+        """(T, len(ARMS), 3) each arm's grasp-site position in the world for robot states (T, >= 44)."""
+        return np.array([[self.fk[arm].forward(q[arm_slice(arm)])[0] for arm in ARMS] for q in states])
+
     def frames(self, states: np.ndarray, env_states: np.ndarray, progress: np.ndarray,
                step_arms: Sequence[str]) -> np.ndarray:
         """(T, F) for one episode's frames (step t = row index; progress (T, S, 3))."""
@@ -242,8 +252,33 @@ def gentle_release_rows(steps: Sequence, containers: Sequence[str] = MOVABLE_CON
 
 
 def push_rows(steps: Sequence) -> list[list[int]]:
-    """Per arm (`ARMS` order), the plan rows of its free pushes (`free_push`; `steps`: the env's `PAStep`s)."""
-    return [[i for i, s in enumerate(steps) if s.arm == arm and free_push(steps, i)] for arm in ARMS]
+    """Per arm (`ARMS` order), the plan rows of its pushes, free (`free_push`) or of an object it carries
+    (`steps`: the env's `PAStep`s): where the VA frame shows the pushing hand (`push_hands`) and the push expert
+    drives (`maptca.train.push_expert`)."""
+    return [[i for i, s in enumerate(steps) if s.arm == arm and s.pa == "push"] for arm in ARMS]
+
+
+def free_push_rows(steps: Sequence) -> list[int]:
+    """The plan rows of the free pushes (`free_push`): what `pushed_bodies` hides and `align_pushes` aligns."""
+    return [i for i in range(len(steps)) if free_push(steps, i)]
+
+
+def push_expert_ignored(steps: Sequence, bodies: Sequence[str]) -> tuple[int, ...]:
+    """The VA features (of frames laid out by `VAFeatures`, `bodies` its body names) the push expert does not read
+    (`TCAConfig.va_ignored`): the time and the phase clocks, every body's orientation, and the pose of each body
+    no push of the plan moves (`pushed_bodies`; a carried push moves the object in the hand). Why: a push's labels
+    (`PushStroke`, `CarryStroke`) depend on where the hand and the pushed body are and on nothing else, and what
+    the stage's candidate hands the expert differs from the demos in exactly these. On lh3 the cup sat in the hand
+    turned 2-5 of the demos' stds (1-2 degrees each) past their range at the push's start, the kettle stayed
+    tilted, the push began at other times; an expert that read them pushed the cup in 1 of 100 validation
+    episodes, and one that does not in 56 (docs/experiments.md, "lh3's cup push: the push expert")."""
+    index = {b: k for k, b in enumerate(bodies)}
+    moved = {b for rows in pushed_bodies(steps, bodies).values() for b in rows}
+    moved |= {index[s.body] for i, s in enumerate(steps) if s.pa == "push" and not free_push(steps, i)
+              and s.body in index}
+    n = len(bodies)
+    poses = [7 * b + k for b in range(n) for k in range(7) if k >= 3 or b not in moved]
+    return tuple(poses + list(range(7 * n, 7 * n + 1 + len(ARMS))))   # then the time and each arm's clock
 
 
 def pushed_bodies(steps: Sequence, bodies: Sequence[str]) -> dict[int, list[int]]:

@@ -136,6 +136,9 @@ class TCAPolicy(nn.Module):
         self.register_buffer("va_std", std.clamp_min(VA_STD_FLOOR))
         mask = torch.ones(c.va_dim) if va_noise_mask is None else torch.as_tensor(va_noise_mask).float()
         self.register_buffer("va_noise_mask", mask)   # which VA features BC's input noise perturbs
+        read = torch.ones(c.va_dim, dtype=torch.bool)
+        read[list(c.va_ignored)] = False
+        self.register_buffer("va_read", read, persistent=False)   # from the config: not in older state dicts
         if self.va_mean.shape != (c.va_dim,) or self.va_std.shape != (c.va_dim,):
             raise ValueError(f"va_mean and va_std must have shape ({c.va_dim},); got {tuple(self.va_mean.shape)} and "
                              f"{tuple(self.va_std.shape)}")
@@ -182,6 +185,8 @@ class TCAPolicy(nn.Module):
         x = (va - self.va_mean) / self.va_std
         if c.hide_pushed:   # a hidden pose (NaN, `VAFeatures`) reads as the visible frames' mean
             x = torch.nan_to_num(x, nan=0.0)
+        if c.va_ignored:   # read as the demos' mean
+            x = torch.where(self.va_read, x, torch.zeros((), dtype=x.dtype, device=x.device))
         q_lh, value = self.lh(x)
         if c.use_context:
             B = va.shape[0]

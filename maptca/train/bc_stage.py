@@ -13,7 +13,8 @@ from pathlib import Path
 from maptca.host import host_tags
 from maptca.io_utils import atomic_dir
 from maptca.policy.config import check_push_options
-from maptca.policy.features import gentle_release_rows, push_rows, release_containers
+from maptca.policy.features import (free_push_rows, gentle_release_rows, push_expert_ignored, push_rows,
+                                    release_containers)
 from maptca.policy.runtime import PolicyEnvSpec, va_options
 from maptca.tracking import Tracker
 from maptca.train.bc import BCConfig, BCResult, run_key, train_bc
@@ -91,10 +92,11 @@ def _train_seed(setup: _SeedSetup, config: BCConfig, dagger: DAggerConfig, oracl
 def _train_push_expert(data: TaskData, step_embeddings, sizes: dict, config: BCConfig, val_fraction: float,
                        code_version: str, work_dir: Path, metrics, on_epoch_end) -> _SeedStage:
     """BC at `config.seed` on the demos read with the pushing hands (`push_hands`; the releasing hands as `sizes`
-    says), resumed from its own state file in `work_dir`: the push expert (`maptca.train.push_expert`)."""
+    says) and blind to what no push depends on (`push_expert_ignored`), resumed from its own state file in
+    `work_dir`: the push expert (`maptca.train.push_expert`)."""
     episodes, _ = load_demos(data, push_hands=True, release_hands=sizes["release_hands"])
-    setup = _SeedSetup.make(data, episodes, step_embeddings, {**sizes, "push_hands": True}, config, val_fraction,
-                            code_version)
+    expert = {**sizes, "push_hands": True, "va_ignored": push_expert_ignored(data.pa_steps, data.bodies)}
+    setup = _SeedSetup.make(data, episodes, step_embeddings, expert, config, val_fraction, code_version)
     return _train_seed(setup, config, DAggerConfig(), [], None, work_dir, metrics, on_epoch_end)
 
 
@@ -136,8 +138,8 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     With `dagger.val_top`, the checkpoint is the best of that many best candidates on the validation scenes and
     `dagger.val_more_episodes` more (`revalidate_top`); with `dagger.val_ensemble_sizes` too, an ensemble of the
     best of them (`validate_ensembles`, `TCAEnsemble`) where it scores higher on those scenes; with
-    `dagger.val_push_expert`, on a plan with a free push, the best candidate with a BC policy that sees its
-    pushing hand on the pushes (`maptca.train.push_expert`), where that scores higher.
+    `dagger.val_push_expert`, on a plan with a push, the best candidate with a BC policy that sees its pushing
+    hand on the pushes (`maptca.train.push_expert`), where that scores higher.
 
     `code_version`: the version of the code that trains (the asset's): every training's run key holds it, so a
     training's state is resumed, or a finished one reused, only by the same code; other code trains anew."""
@@ -148,11 +150,12 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
     if config.seed in extra_seeds or len(set(extra_seeds)) < len(extra_seeds):
         raise ValueError(f"extra_seeds must be distinct and differ from the stage's seed {config.seed}; "
                          f"got {list(extra_seeds)!r}")
-    # only a plan with a free push has pushing hands to show or bodies to hide (`push_rows`), only the containers
-    # a plan releases into have releasing hands (`gentle_release_rows`): the others' policies, and their run keys,
-    # stay
-    free = any(push_rows(data.pa_steps))
-    push_hands, hide_pushed = (free and bool(sizes.get(k)) for k in ("push_hands", "hide_pushed"))
+    # only a plan with a push has pushing hands to show (`push_rows`), only one with a free push bodies to hide
+    # (`free_push_rows`), only the containers a plan releases into have releasing hands (`gentle_release_rows`):
+    # the others' policies, and their run keys, stay
+    pushes = any(push_rows(data.pa_steps))
+    push_hands = pushes and bool(sizes.get("push_hands"))
+    hide_pushed = bool(free_push_rows(data.pa_steps)) and bool(sizes.get("hide_pushed"))
     check_push_options(push_hands, hide_pushed)
     released_into = {s.target for s in data.pa_steps if s.pa == "release"}
     release_hands = tuple(c for c in release_containers("release_hands", sizes.get("release_hands"))
@@ -214,7 +217,7 @@ def run_bc_stage(data: TaskData, sizes: dict, config: BCConfig, val_fraction: fl
                 # (chosen: the best member, whose seed's stage gives the summary's sample counts)
                 policy, kept_name, best, chosen = ensemble, name, score, members[0]
         push_expert = {}
-        if dagger.val_push_expert and pooled and free and not (push_hands or hide_pushed):
+        if dagger.val_push_expert and pooled and pushes and not (push_hands or hide_pushed):
             offset = len(history)
             log.info("BC stage %s: the push expert (BC with the pushing hands, seed %d)", data.partition, config.seed)
             expert = _train_push_expert(data, step_embeddings, sizes, config, val_fraction, code_version,

@@ -30,6 +30,7 @@ class DemoEpisode:
     r_now: np.ndarray      # (T,) R_LLM(o_t)
     action: np.ndarray     # (T, 20) the policy's actions: target poses and closures (maptca.policy.action)
     noise_mask: np.ndarray | None = None   # (F,) VAFeatures.physical_mask of these frames
+    hands: np.ndarray | None = None        # (T, 2, 3) each hand's grasp-site position (what pushes are labelled from)
 
 
 @dataclass
@@ -190,7 +191,7 @@ def load_lh_demo(root: str | Path, task: str, horizon: int, steps: Sequence, rob
         out.append(DemoEpisode(va=va.frames(state[rows], env_state[rows], prog, step_arms),
                                progress=prog, r_now=r_now[rows],
                                action=relabel_goals(action[rows], prog, steps, goal_pas, pause_pas),
-                               noise_mask=va.physical_mask()))
+                               noise_mask=va.physical_mask(), hands=va.hand_positions(state[rows])))
     if not out:
         raise ValueError(f"LH_demo dataset at {root} has no episodes")
     return out

@@ -16,7 +16,8 @@ open: 0 of 25 pushes), that trajectory closed the drawer in 6 of 6 scenes; taken
 the step began, in 2 of 6 (the policy had moved it before). But the learner does not follow it: it cannot see
 where its hand is. For a policy that sees the pushing hand (`TCAConfig.push_hands`), a free push (of a drawer or
 a tray, not held) is labelled from where the hand is instead (`PushStroke`), in the corrections and in the demos
-(`relabel_pushes`).
+(`relabel_pushes`). So is every push of an object the arm carries (lh3's cup, set down and slid to the person:
+`CarryStroke`), whatever the policy's VA: it sees its hand through the object in it.
 
 A grasp is a trajectory too, relative to the object where the step began (it has not moved yet): the demos come
 down over it, close the hand gradually and settle. A cloned grasp that ends 2-3 cm off that pose still counts
@@ -54,8 +55,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from maptca.policy.action import PER_ARM
-from maptca.policy.features import CLOCK_SCALE, active_row, arm_rows, free_push, pushing_hand
+from maptca.policy.features import CLOCK_SCALE, active_row, arm_rows, free_push
 from maptca.sim.robot import ARMS
+from maptca.train.carry import CarryStroke
 from maptca.train.demos import DemoEpisode, step_frames
 
 ORACLE_PAS = ("lift", "move", "tilt", "release", "push")   # grasps too where the oracle's kind says so
@@ -99,7 +101,8 @@ class StepLabel:
     # the reference body where the step began (world with no reference)
     trajectory: np.ndarray | None = None
     place: "Placement | None" = None   # a move or a release of a placing oracle: where its object goes
-    stroke: "PushStroke | None" = None   # a free push, labelled from where the hand is instead (`PushStroke`)
+    # a push labelled from where the hand is instead: a free push's `PushStroke`, a carried object's `CarryStroke`
+    stroke: "PushStroke | CarryStroke | None" = None
 
 
 @dataclass(frozen=True)
@@ -201,14 +204,14 @@ def fit_strokes(episodes: Sequence[DemoEpisode], steps: Sequence, bodies: Sequen
     return out
 
 
-def relabel_pushes(episodes: Sequence[DemoEpisode], steps: Sequence, strokes: dict[int, PushStroke]
+def relabel_pushes(episodes: Sequence[DemoEpisode], steps: Sequence, strokes: dict[int, "PushStroke | CarryStroke"]
                    ) -> list[DemoEpisode]:
-    """The episodes with each frame of a stroked push (`strokes`, by plan step) labelled as the oracle labels it,
-    from the hand the frame shows (`pushing_hand`; the frames must be built with `push_rows`): a waypoint, held
-    until the hand is there. Why: a push's frame targets are a smooth path a centimetre ahead of the hand, and a
-    policy that sees its hand learns "target = here" from them (lh2, the hand in the VA and the oracle's labels as
-    the corrections: the hand stayed in the drawer, 0 of 12 pushes it reached; with its demos relabelled too, 10 of
-    12, README)."""
+    """The episodes with each frame of a stroked push (`strokes`, by plan step: a free push's `PushStroke`, a
+    carried object's `CarryStroke`) labelled as the oracle labels it, from where the frame's hand is
+    (`DemoEpisode.hands`): a waypoint ahead of the hand. Why: a push's frame targets are a smooth path a
+    centimetre ahead of the hand, and a policy that sees its hand (or the object in it) learns "target = here"
+    from them (lh2, the hand in the VA and the oracle's labels as the corrections: the hand stayed in the drawer, 0
+    of 12 pushes it reached; with its demos relabelled too, 10 of 12, README)."""
     rows = arm_rows([s.arm for s in steps])
     out = []
     for e in episodes:
@@ -216,7 +219,8 @@ def relabel_pushes(episodes: Sequence[DemoEpisode], steps: Sequence, strokes: di
         for i, stroke in strokes.items():
             k = ARMS.index(steps[i].arm)
             for t in step_frames(e, rows[steps[i].arm], i):
-                action[t, k * PER_ARM:(k + 1) * PER_ARM] = stroke.action(e.va[t], pushing_hand(e.va[t], k))
+                if (label := stroke.action(e.va[t], e.hands[t, k])) is not None:   # (a carried object: held)
+                    action[t, k * PER_ARM:(k + 1) * PER_ARM] = label
         out.append(replace(e, action=action))
     return out
 
@@ -382,7 +386,7 @@ class KeyposeOracle:
         def how(lab: StepLabel) -> str:
             return ("~trajectory" if lab.trajectory is not None else "") + \
                 (f"~place{list(lab.place.others)}" if lab.place is not None else "") + \
-                ("~stroke" if lab.stroke is not None else "")
+                ("" if lab.stroke is None else "~stroke" if isinstance(lab.stroke, PushStroke) else "~carry")
 
         return ",".join(f"{i}:{lab.pa}{how(lab)}" for i, lab in sorted(self.labels.items()))
 
@@ -410,8 +414,9 @@ class KeyposeOracle:
             if lab.stroke is not None:   # from where the hand is
                 if hands is None:
                     raise ValueError(f"KeyposeOracle.label: plan step {i} (push) is stroked: it needs `hands`")
-                out[k * PER_ARM:(k + 1) * PER_ARM] = lab.stroke.action(va, hands[k])
-                labelled = True
+                if (stroked := lab.stroke.action(va, hands[k])) is not None:   # None: a carried object dropped
+                    out[k * PER_ARM:(k + 1) * PER_ARM] = stroked
+                    labelled = True
                 continue
             if lab.trajectory is not None:   # the demos' mean action as far into the step
                 out[k * PER_ARM:(k + 1) * PER_ARM] = lab.trajectory[min(int(round(clock * CLOCK_SCALE)),

@@ -18,8 +18,9 @@ from maptca.eval.rollout import EvalResult, eval_seeds, evaluate_policy
 from maptca.planner.lh_demo_io import LH_META
 from maptca.planner.reward import to_pa_steps
 from maptca.planner.schema import PlannerReply
-from maptca.policy.features import push_rows
+from maptca.policy.features import free_push_rows
 from maptca.policy.runtime import PolicyEnvSpec
+from maptca.train.carry import fit_carry_strokes
 from maptca.train.demos import align_pushes, body_names, load_lh_demo
 from maptca.train.oracle import fit_strokes, relabel_pushes
 
@@ -66,16 +67,18 @@ def load_demos(data: TaskData, push_hands: bool, hide_pushed: bool = False, rele
                ) -> tuple[list, dict]:
     """The partition's LH_demo episodes (`hide_pushed`: their VA frames hide what a free push moves, and its frames
     are labelled with one demo's path, `align_pushes`; `release_hands`: they hold the hands' closures while
-    releasing into these containers) and, with `push_hands`, each free push's `PushStroke` (by plan step), fitted
-    on the demos, whose push frames are then relabelled with it (`relabel_pushes`). Both stages read the demos
-    through this, so DA-PPO's demonstration loss sees the labels BC learnt."""
+    releasing into these containers) and, with `push_hands`, the stroke of each push (by plan step: a free push's
+    `PushStroke`, a carried object's `CarryStroke`), fitted on the demos, whose push frames are then relabelled
+    with it (`relabel_pushes`). Both stages read the demos through this, so DA-PPO's demonstration loss sees the
+    labels BC learnt."""
     episodes = load_lh_demo(data.lh_demo_root, data.task, data.horizon, data.pa_steps, push_hands=push_hands,
                             hide_pushed=hide_pushed, release_hands=release_hands)
     if hide_pushed:   # the push is then timed by the clock alone: one path to follow (`align_pushes`)
-        episodes = align_pushes(episodes, data.pa_steps, sorted(i for rows in push_rows(data.pa_steps) for i in rows))
+        episodes = align_pushes(episodes, data.pa_steps, free_push_rows(data.pa_steps))
     if not push_hands:
         return episodes, {}
-    strokes = fit_strokes(episodes, data.pa_steps, data.bodies)
+    strokes = {**fit_strokes(episodes, data.pa_steps, data.bodies),
+               **fit_carry_strokes(episodes, data.pa_steps, data.bodies)}
     return relabel_pushes(episodes, data.pa_steps, strokes), strokes
 
 
