@@ -68,6 +68,21 @@ def test_the_push_expert_ignores_the_clocks_every_orientation_and_what_no_push_m
     assert push_expert_ignored(reference_plan("lh1"), ["obj_a", "obj_b"]) == tuple(range(14)) + tuple(clocks(2))
 
 
+def test_only_an_expert_for_a_carried_push_is_blind():
+    """The stage's expert sizes: lh3 (the cup carried, then pushed) ignores `push_expert_ignored`'s features; lh2
+    and lh4 (free pushes) read every feature, as their experts were measured."""
+    from maptca.policy.features import push_expert_ignored
+    from maptca.sim.plans import reference_plan
+    from maptca.train.bc_stage import push_expert_sizes
+
+    sizes = {"d_model": 32, "release_hands": False}
+    lh3 = push_expert_sizes(reference_plan("lh3"), ["kettle", "cup"], sizes)
+    assert lh3 == {**sizes, "push_hands": True, "va_ignored": push_expert_ignored(reference_plan("lh3"), ["kettle", "cup"])}
+    assert len(lh3["va_ignored"]) == 14
+    for task, bodies in (("lh2", ["obj_a", "obj_b", "drawer"]), ("lh4", ["obj_a", "obj_b", "tray"])):
+        assert push_expert_sizes(reference_plan(task), bodies, sizes) == {**sizes, "push_hands": True, "va_ignored": ()}
+
+
 def test_a_by_step_ensemble_drives_each_arm_by_the_member_its_active_step_is_routed_to(lh2, tmp_path):
     from maptca.eval.cache import policy_digest
     from maptca.policy.ensemble import PUSH_HAND_FEATURES, TCAEnsemble

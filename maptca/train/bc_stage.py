@@ -92,12 +92,21 @@ def _train_seed(setup: _SeedSetup, config: BCConfig, dagger: DAggerConfig, oracl
 def _train_push_expert(data: TaskData, step_embeddings, sizes: dict, config: BCConfig, val_fraction: float,
                        code_version: str, work_dir: Path, metrics, on_epoch_end) -> _SeedStage:
     """BC at `config.seed` on the demos read with the pushing hands (`push_hands`; the releasing hands as `sizes`
-    says) and blind to what no push depends on (`push_expert_ignored`), resumed from its own state file in
-    `work_dir`: the push expert (`maptca.train.push_expert`)."""
+    says; on a carried push blind to what no push depends on: `push_expert_sizes`), resumed from its own state
+    file in `work_dir`: the push expert (`maptca.train.push_expert`)."""
     episodes, _ = load_demos(data, push_hands=True, release_hands=sizes["release_hands"])
-    expert = {**sizes, "push_hands": True, "va_ignored": push_expert_ignored(data.pa_steps, data.bodies)}
+    expert = push_expert_sizes(data.pa_steps, data.bodies, sizes)
     setup = _SeedSetup.make(data, episodes, step_embeddings, expert, config, val_fraction, code_version)
     return _train_seed(setup, config, DAggerConfig(), [], None, work_dir, metrics, on_epoch_end)
+
+
+def push_expert_sizes(steps, bodies, sizes: dict) -> dict:
+    """The push expert's TCA sizes: the candidates' (`sizes`) with the pushing hands, and, on a plan that pushes an
+    object it carries, blind to what no push depends on (`push_expert_ignored`). Why only there: the blindness was
+    measured on lh3's cup push (0.837 against the candidate's 0.779 on 100 validation scenes); the free-push experts of lh2 and lh4 were measured
+    reading everything, and are kept as measured."""
+    carried = set(i for rows in push_rows(steps) for i in rows) - set(free_push_rows(steps))
+    return {**sizes, "push_hands": True, "va_ignored": push_expert_ignored(steps, bodies) if carried else ()}
 
 
 def fit_oracles(data: TaskData, train_eps: list, strokes: dict, dagger: DAggerConfig) -> list[KeyposeOracle]:
