@@ -16,8 +16,9 @@ open: 0 of 25 pushes), that trajectory closed the drawer in 6 of 6 scenes; taken
 the step began, in 2 of 6 (the policy had moved it before). But the learner does not follow it: it cannot see
 where its hand is. For a policy that sees the pushing hand (`TCAConfig.push_hands`), a free push (of a drawer or
 a tray, not held) is labelled from where the hand is instead (`PushStroke`), in the corrections and in the demos
-(`relabel_pushes`). So is every push of an object the arm carries (lh3's cup, set down and slid to the person:
-`CarryStroke`), whatever the policy's VA: it sees its hand through the object in it.
+(`relabel_pushes`). For such a policy (the push expert) so is every push of an object the arm carries (lh3's cup,
+set down and slid to the person: `CarryStroke`); the candidates, which see the hand only through the object, did
+not push on those labels either, and keep the demos' (`maptca.train.stages.load_demos`).
 
 A grasp is a trajectory too, relative to the object where the step began (it has not moved yet): the demos come
 down over it, close the hand gradually and settle. A cloned grasp that ends 2-3 cm off that pose still counts
