@@ -263,6 +263,11 @@ def free_push_rows(steps: Sequence) -> list[int]:
     return [i for i in range(len(steps)) if free_push(steps, i)]
 
 
+def carried_push_rows(steps: Sequence) -> list[int]:
+    """The plan rows of the pushes that are not `free_push`: of an object the arm carries (lh3's cup)."""
+    return [i for i, s in enumerate(steps) if s.pa == "push" and not free_push(steps, i)]
+
+
 def push_expert_ignored(steps: Sequence, bodies: Sequence[str]) -> tuple[int, ...]:
     """The VA features (of frames laid out by `VAFeatures`, `bodies` its body names) the push expert does not read
     (`TCAConfig.va_ignored`): the time and the phase clocks, every body's orientation, and the pose of each body
@@ -274,8 +279,7 @@ def push_expert_ignored(steps: Sequence, bodies: Sequence[str]) -> tuple[int, ..
     episodes, and one that does not in 56 (docs/experiments.md, "lh3's cup push: the push expert")."""
     index = {b: k for k, b in enumerate(bodies)}
     moved = {b for rows in pushed_bodies(steps, bodies).values() for b in rows}
-    moved |= {index[s.body] for i, s in enumerate(steps) if s.pa == "push" and not free_push(steps, i)
-              and s.body in index}
+    moved |= {index[steps[i].body] for i in carried_push_rows(steps) if steps[i].body in index}
     n = len(bodies)
     poses = [7 * b + k for b in range(n) for k in range(7) if k >= 3 or b not in moved]
     return tuple(poses + list(range(7 * n, 7 * n + 1 + len(ARMS))))   # then the time and each arm's clock

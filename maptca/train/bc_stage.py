@@ -13,8 +13,8 @@ from pathlib import Path
 from maptca.host import host_tags
 from maptca.io_utils import atomic_dir
 from maptca.policy.config import check_push_options
-from maptca.policy.features import (free_push_rows, gentle_release_rows, push_expert_ignored, push_rows,
-                                    release_containers)
+from maptca.policy.features import (carried_push_rows, free_push_rows, gentle_release_rows, push_expert_ignored,
+                                    push_rows, release_containers)
 from maptca.policy.runtime import PolicyEnvSpec, va_options
 from maptca.tracking import Tracker
 from maptca.train.bc import BCConfig, BCResult, run_key, train_bc
@@ -105,8 +105,8 @@ def push_expert_sizes(steps, bodies, sizes: dict) -> dict:
     object it carries, blind to what no push depends on (`push_expert_ignored`). Why only there: the blindness was
     measured on lh3's cup push (0.837 against the candidate's 0.779 on 100 validation scenes); the free-push experts of lh2 and lh4 were measured
     reading everything, and are kept as measured."""
-    carried = set(i for rows in push_rows(steps) for i in rows) - set(free_push_rows(steps))
-    return {**sizes, "push_hands": True, "va_ignored": push_expert_ignored(steps, bodies) if carried else ()}
+    ignored = push_expert_ignored(steps, bodies) if carried_push_rows(steps) else ()
+    return {**sizes, "push_hands": True, "va_ignored": ignored}
 
 
 def fit_oracles(data: TaskData, train_eps: list, strokes: dict, dagger: DAggerConfig) -> list[KeyposeOracle]:

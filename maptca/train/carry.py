@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from maptca.policy.action import PER_ARM
-from maptca.policy.features import arm_rows, free_push
+from maptca.policy.features import arm_rows, carried_push_rows
 from maptca.sim.robot import ARMS
 from maptca.train.demos import DemoEpisode, step_frames
 
@@ -87,8 +87,9 @@ def fit_carry_strokes(episodes: Sequence[DemoEpisode], steps: Sequence, bodies: 
     rows = arm_rows([s.arm for s in steps])
     index = {b: i for i, b in enumerate(bodies)}
     out = {}
-    for i, s in enumerate(steps):
-        if s.pa != "push" or free_push(steps, i) or s.body not in index:
+    for i in carried_push_rows(steps):
+        s = steps[i]
+        if s.body not in index:
             continue
         k = ARMS.index(s.arm)
         runs = [(e, step_frames(e, rows[s.arm], i)) for e in episodes]
